@@ -36,7 +36,7 @@ bench: system $(STAMP)
 
 # Regenerates the shipped recorded streams in data/streams from the project's own simulated body motion.
 streams: system $(STAMP)
-	$(VPY) -m devices.simulate data/streams
+	$(VPY) -m sim.streams data/streams
 
 fuzz: system $(STAMP)
 	$(VPY) -m pip install -q -e '.[fuzz]'

@@ -1,4 +1,4 @@
-"""Command line of the motion-capture tool: one sub-command per job, thin over the packages.
+"""Command line of the motion-capture tool: the parser, and one sub-command per module of jobs/.
 
 Exit codes: 0 success, 1 a job that failed at run time (a device error), 2 bad usage or bad input.
 Errors go to stderr as one sentence naming the file, offset or frame.
@@ -6,7 +6,7 @@ Errors go to stderr as one sentence naming the file, offset or frame.
 from __future__ import annotations
 
 import argparse
-import json
+import importlib
 import logging
 import sys
 from pathlib import Path
@@ -151,196 +151,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = job("demo", "Replay every shipped device stream through its real transport, record them at once into a session, "
                     "inspect it; then fuse a simulated human-chair capture (out/demo-fusion) and score it against its truth.")
     p.add_argument("--out", type=Path, default=ROOT / "out" / "demo-session.mcap", help="where the session goes (default out/demo-session.mcap)")
+    p.set_defaults(streams=SHIPPED_STREAMS)
     return parser
 
 
-def decoder_options(args: argparse.Namespace) -> dict:
-    options = {}
-    for flag, kind, option in (("position_unit", "xsens-mvn", "position_unit"), ("angle_order", "bno08x-rvc", "angle_order")):
-        value = getattr(args, flag, None)
-        if value is None:
-            continue
-        if args.device != kind:
-            raise UsageError(f"--{flag.replace('_', '-')} applies to {kind} only, not to {args.device}")
-        options[option] = value
-    return options
+# job name -> its module in jobs/ (imported when run, so that `--help` and light jobs load little)
+JOBS = {name: f"jobs.{name}" for name in ("devices", "decode", "record", "inspect", "calibrate", "convert",
+                                          "fuse", "replay", "demo")}
 
 
-def run_devices(args: argparse.Namespace) -> int:
-    from devices.transports import list_hid_devices, list_serial_ports
-
-    found = list_serial_ports() + list_hid_devices()
-    if args.json:
-        for device in found:
-            print(json.dumps(device.to_json()))
-        return 0
-    if not found:
-        print("no serial ports or HID devices found")
-        return 0
-    for device in found:
-        print(device.describe())
-    return 0
-
-
-def run_decode(args: argparse.Namespace) -> int:
-    from devices.decoding import decode_capture
-    from devices.registry import get_kind
-
-    kind = get_kind(args.device)
-    result = decode_capture(kind, args.file, decoder_options(args))
-    to_json = kind.codec().to_json
-    out = sys.stdout
-    for item in result.items:
-        out.write(json.dumps(to_json(item)))
-        out.write("\n")
-    out.flush()
-    print(json.dumps(result.summary()), file=sys.stderr)
-    return 0
-
-
-def is_session(path: Path) -> bool:
-    from ingest.session import MCAP_MAGIC
-
-    try:
-        with open(path, "rb") as handle:
-            return handle.read(len(MCAP_MAGIC)) == MCAP_MAGIC
-    except OSError as error:
-        raise InputError(f"cannot read {path}: {error.strerror}") from None
-
-
-def key_values(pairs: list[str], option: str) -> dict[str, str]:
-    out = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise UsageError(f"{option} takes KEY=VALUE, not {pair!r}")
-        out[key] = value
-    return out
-
-
-def run_record(args: argparse.Namespace) -> int:
-    from ingest.record_job import record_session
-
-    if args.duration is not None and args.duration <= 0:
-        raise UsageError("--duration must be positive")
-    body = {}
-    for key, value in key_values(args.body, "--body").items():
-        try:
-            body[key] = float(value)
-        except ValueError:
-            raise UsageError(f"--body {key} must be a number in metres, not {value!r}") from None
-    report = record_session(args.spec, args.out, duration_s=args.duration, subject=args.subject,
-                            meta=key_values(args.meta, "--meta"), body=body, chair=args.chair,
-                            on_status=lambda line: print(line, file=sys.stderr, flush=True))
-    print(json.dumps(report, indent=2))
-    return 1 if report.get("failure") else 0
-
-
-def run_inspect(args: argparse.Namespace) -> int:
-    from ingest.session import check_session, open_session, summarize
-
-    summary = summarize(open_session(args.session))
-    if args.check:
-        summary["check"] = check_session(args.session)
-    print(json.dumps(summary, indent=2))
-    return 1 if args.check and summary["check"] else 0
-
-
-def run_calibrate(args: argparse.Namespace) -> int:
-    from fusion.calibration import calibrate_session
-
-    if args.window <= 0:
-        raise UsageError("--window must be positive")
-    print(json.dumps(calibrate_session(args.session, pose=args.pose, at_s=args.at, window_s=args.window), indent=2))
-    return 0
-
-
-def run_convert(args: argparse.Namespace) -> int:
-    from ingest.convert import convert_file
-
-    result = convert_file(args.source, args.target, rig=args.rig, skeleton=args.skeleton, fps=args.fps,
-                          device_id=args.device_id, character=args.character, frame_rate=args.frame_rate,
-                          euler_order=args.euler_order, unit=args.unit, up=args.up, joint_map=args.map, as_=args.as_)
-    print(json.dumps({"written": str(args.target), **result}), file=sys.stderr)
-    return 0
-
-
-def run_fuse(args: argparse.Namespace) -> int:
-    from fusion.fuse_job import run_fuse as fuse_files
-
-    weights = {}
-    for name, value in key_values(args.weight, "--weight").items():
-        try:
-            weights[name] = float(value)
-        except ValueError:
-            raise UsageError(f"--weight {name} takes a number, not {value!r}") from None
-    summary = fuse_files(args.imu, args.fits, args.out, args.report, chair=args.chair, chair_poses=args.chair_poses,
-                         online=args.online, offset_s=args.offset, skeleton=args.skeleton, fps=args.fps,
-                         lag_s=args.lag, plots=not args.no_plots, yaw_only=not args.full_rotation, weights=weights)
-    print(json.dumps(summary, indent=2))
-    return 0
-
-
-def run_replay(args: argparse.Namespace) -> int:
-    from devices.captures import read_capture
-    from devices.registry import get_kind
-    from devices.replay import replay_pty, replay_udp
-    from devices.transports import parse_udp_url
-
-    if args.speed < 0:
-        raise UsageError("--speed must be >= 0")
-    if is_session(args.file):
-        return replay_session_file(args)
-    if args.device is None:
-        raise UsageError(f"{args.file} is a capture: say its device kind with --device")
-    if not args.to and not args.pty:
-        raise UsageError("say where the capture goes: --to udp://HOST:PORT or --pty")
-    kind = get_kind(args.device)
-    capture = read_capture(args.file)
-    if args.to:
-        if len(args.to) > 1:
-            raise UsageError("a capture goes to one --to address")
-        if kind.transport != "udp":
-            raise UsageError(f"{kind.name} is a {kind.transport} device; use --pty for serial kinds")
-        host, port = parse_udp_url(args.to[0])
-        sent = replay_udp(capture.records, host, port, speed=args.speed)
-        print(json.dumps({"sent_datagrams": sent, "to": f"{host}:{port}"}), file=sys.stderr)
-        return 0
-    if kind.transport != "serial":
-        raise UsageError(f"{kind.name} is a {kind.transport} device; --pty is for serial kinds"
-                         + (" (HID captures replay through the driver URL hidreplay://FILE)" if kind.transport == "hid" else ""))
-    stats = replay_pty(capture.records, kind=kind.name, speed=args.speed, link=args.link,
-                       on_open=lambda path: print(f"serial port: {path}", file=sys.stderr, flush=True))
-    print(json.dumps(stats), file=sys.stderr)
-    return 0
-
-
-def replay_session_file(args: argparse.Namespace) -> int:
-    from ingest.session import open_session
-    from ingest.session_replay import replay_session
-
-    if args.pty or args.device:
-        raise UsageError("a session replays every device it holds: --device and --pty are for captures")
-    targets = key_values(args.to or [], "--to")
-    playbacks = replay_session(open_session(args.file), speed=args.speed, udp_targets=targets, link_dir=args.link,
-                               on_ready=lambda p: print(f"{p.device_id} ({p.kind}): {p.target}", file=sys.stderr, flush=True))
-    print(json.dumps([vars(p) for p in playbacks]), file=sys.stderr)
-    return 0
-
-
-def run_demo(args: argparse.Namespace) -> int:
-    from ingest.demo import fuse_demo, record_demo
-
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    report = {"recording": record_demo(SHIPPED_STREAMS, args.out)}
-    report["fusion"] = fuse_demo(args.out.parent / "demo-fusion")
-    print(json.dumps(report, indent=2))
-    return 0 if report["recording"]["all_samples_recorded"] else 1
-
-
-JOBS = {"devices": run_devices, "decode": run_decode, "record": run_record, "inspect": run_inspect,
-        "calibrate": run_calibrate, "convert": run_convert, "fuse": run_fuse, "replay": run_replay,
-        "demo": run_demo}
+def run_job(args: argparse.Namespace) -> int:
+    return importlib.import_module(JOBS[args.job]).run(args)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -349,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     try:
-        return JOBS[args.job](args)
+        return run_job(args)
     except (InputError, UsageError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

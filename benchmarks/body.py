@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 
-from fusion.skeleton import forward_kinematics, pose_to_matrices, skeleton_from_height  # noqa: E402
+from body.skeleton import forward_kinematics, pose_to_matrices, skeleton_from_height  # noqa: E402
 
 TARGET_S = 0.2
 

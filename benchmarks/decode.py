@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from core.samples import Sample  # noqa: E402
 from devices.registry import KINDS  # noqa: E402
-from devices.simulate import generate_motion  # noqa: E402
+from sim.segment_motion import generate_motion  # noqa: E402
 
 # (label, kind, encode_motion options). The targets name the MVN pose datagram at the suit's top
 # rate and the typical MTi frame (counter, time, orientation, acceleration, rate of turn, field).

@@ -13,7 +13,7 @@ MVNX half: ingest.mvnx.load_mvnx against the `mvnx` package (mvnx.load) on the r
 
 Hour-long MVNX ("mvnx_hour"): an MVNX of --hour-seconds at 60 Hz (default 3600 s: 216,000 frames x
 23 segments) is made in a temporary folder from a synthetic take: the shipped MVN stream
-(data/streams/xsens-mvn.pcap, devices.simulate's motion) recorded into a session and written by
+(data/streams/xsens-mvn.pcap, sim.segment_motion's motion) recorded into a session and written by
 ingest.mvnx_writer, its 240 normal frames repeated (index and time renumbered) and streamed to disk.
 Then, each in a fresh Python process so that its peak resident memory (VmHWM, reset after the
 imports through /proc/self/clear_refs) is its own:
@@ -46,7 +46,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ingest.bvh import Bvh, BvhJoint, read_bvh, write_bvh
+from body.rig import Bvh, BvhJoint
+from ingest.bvh import read_bvh, write_bvh
 
 REAL_BVH = ROOT.parent / "shared" / "data" / "real" / "xsens_upperbody_take.bvh"
 PRECISION = 6  # decimals both libraries write: MVN's own export uses 6
@@ -212,7 +213,7 @@ def synthetic_mvnx(tmp: Path) -> Path:
     from core.samples import Sample
     from devices.decoding import decode_capture
     from devices.registry import KINDS
-    from devices.streams import stream_path
+    from sim.streams import stream_path
     from ingest.mvnx_writer import write_session_mvnx
     from ingest.session import SessionWriter, open_session
     from ingest.session_format import device_message_json

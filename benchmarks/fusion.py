@@ -1,8 +1,8 @@
 """Fusion against ground truth (issue 5); prints one JSON object.
 
-Ground truths: fusion.capture_sim.sitting_motion (procedural human-chair interaction, --duration s)
+Ground truths: sim.capture.sitting_motion (procedural human-chair interaction, --duration s)
 and the real MVNX take in ../shared/data/real (skipped, with the reason, where absent). From each,
-fusion.capture_sim.simulate_capture makes both inputs with their defects; fusion.fuse.fuse fuses
+sim.capture.simulate_capture makes both inputs with their defects; fusion.fuse.fuse fuses
 them offline and online; everything is scored against the truth with fusion.metrics.
 
 Each method is scored on its own frames against the truth interpolated there (the truth is on the
@@ -47,10 +47,11 @@ import numpy as np  # noqa: E402
 
 from core.rotations import quat_from_axis_angle, quat_to_axis_angle  # noqa: E402
 from fusion import metrics  # noqa: E402
-from fusion.capture_sim import (  # noqa: E402
+from sim.capture import (  # noqa: E402
     KinectDefects, SimulatedCapture, imu_in_scene, interpolate_motion, real_take, simulate_capture, sitting_motion,
 )
-from fusion.motion import Motion, slerp  # noqa: E402
+from body.motion import Motion  # noqa: E402
+from body.sampling import slerp  # noqa: E402
 from fusion.one_euro import one_euro, one_euro_rotations  # noqa: E402
 
 REAL_TAKE = ROOT.parent / "shared" / "data" / "real" / "xsens_upperbody_take.mvnx"

@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT))
 from devices import mvn, xbus  # noqa: E402
 from devices.transports import free_udp_port  # noqa: E402
 from devices.replay import PtyReplay  # noqa: E402
-from devices.simulate import generate_motion  # noqa: E402
+from sim.segment_motion import generate_motion  # noqa: E402
 from ingest.session import open_session, summarize  # noqa: E402
 
 MVN_RATE_HZ = 240.0

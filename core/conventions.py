@@ -65,6 +65,8 @@ MVN_SEGMENTS = (
     "RightUpperLeg", "RightLowerLeg", "RightFoot", "RightToe",
     "LeftUpperLeg", "LeftLowerLeg", "LeftFoot", "LeftToe",
 )
+# Parent of each segment (index into MVN_SEGMENTS; -1 for the root), the tree of MVN's joints.
+MVN_PARENTS = (-1, 0, 1, 2, 3, 4, 5, 4, 7, 8, 9, 4, 11, 12, 13, 0, 15, 16, 17, 0, 19, 20, 21)
 MVN_PROP_IDS = (24, 25, 26, 27)
 MVN_FINGER_SEGMENTS_PER_HAND = 20
 

@@ -32,7 +32,7 @@ from core.errors import UsageError
 from core.rotations import matrix_to_quat, quat_from_zyx_euler, quat_multiply, quat_to_euler
 from core.samples import DeviceMessage, Sample
 from devices.base import Decoded, DecoderBase, FixedFrameScanner, SequenceTracker
-from devices.simulate import BodyMotion, resample
+from core.body_motion import BodyMotion
 
 KIND = "bno08x-rvc"
 DEFAULT_BAUD = 115200  # UART-RVC runs at 115200 8N1 (datasheet 1.3.5)
@@ -166,7 +166,7 @@ def encode_motion(motion: BodyMotion, *, segment: str = "LeftLowerLeg", rate_hz:
     if not rate_hz > 0:
         raise UsageError(f"rate_hz must be positive, not {rate_hz}")
     if abs(motion.rate_hz - rate_hz) > 1e-6 * rate_hz:
-        motion = resample(motion, rate_hz)
+        motion = motion.at_rate(rate_hz)
     s = motion.segment_index(segment)
     ypr = quat_to_euler("ZYX", motion.quaternion[:, s])
     acc = motion.acceleration[:, s]

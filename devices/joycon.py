@@ -85,7 +85,7 @@ from core.rotations import quat_valid
 from core.samples import DeviceMessage, Sample
 from devices.ahrs import AhrsSettings, OrientationFilter
 from devices.base import Decoded, DecoderBase, ReplyTimeout, SequenceTracker
-from devices.simulate import BodyMotion, resample
+from core.body_motion import BodyMotion
 
 KIND = "joycon"
 NINTENDO_VENDOR_ID = 0x057E
@@ -683,7 +683,7 @@ def encode_motion(motion: BodyMotion, *, segment: str = "RightHand", side: str =
         raise UsageError(f"side must be left, right or pro, not {side!r}")
     rate = NS_PER_S / IMU_SAMPLE_PERIOD_NS
     if abs(motion.rate_hz - rate) > 1e-6:
-        motion = resample(motion, rate)
+        motion = motion.at_rate(rate)
     s = motion.segment_index(segment)
     if include_calibration_replies:
         cal: ImuCalibration | None = USER_CALIBRATION if user_calibration else FACTORY_CALIBRATION

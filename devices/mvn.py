@@ -66,10 +66,12 @@ from typing import Any, Iterable, NamedTuple, Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from core.body_motion import BodyMotion
 from core.conventions import (
     CM,
     DEG,
     FRAME_TO_WORLD,
+    MVN_PARENTS,
     MVN_SEGMENTS,
     NS_PER_S,
     QUATERNION_NORM_TOLERANCE,
@@ -78,7 +80,6 @@ from core.errors import UsageError
 from core.rotations import quat_change_basis, quat_conjugate, quat_multiply, quat_rotate
 from core.samples import DeviceMessage, Sample
 from devices.base import Decoded, DecoderBase, ErrorCounts, SequenceTracker
-from devices.simulate import MVN_PARENTS, BodyMotion, resample
 
 KIND = "xsens-mvn"
 DEFAULT_PORT = 9763  # spec 2.3: "9 = X, M = 6, E = 3"
@@ -957,21 +958,20 @@ def encode_datagrams(message_type: str, payload: bytes, item_count: int, *, samp
     return out
 
 
-def _tpose_origins() -> np.ndarray:
-    """(23, 3) m: segment origins with every orientation identity (spec 2.6.2's T-pose), Z-up."""
-    from devices.simulate import MVN_OFFSETS_M, STANDING_PELVIS_HEIGHT_M
-
-    origins = np.zeros((len(MVN_SEGMENTS), 3))
-    origins[0] = [0.0, 0.0, STANDING_PELVIS_HEIGHT_M]
-    for s in range(1, len(MVN_SEGMENTS)):
-        origins[s] = origins[MVN_PARENTS[s]] + MVN_OFFSETS_M[s]
+def _tpose_origins(motion: BodyMotion) -> np.ndarray:
+    """(23, 3) m: segment origins with every orientation identity (spec 2.6.2's T-pose), Z-up: the
+    motion's own body."""
+    if motion.rest_origins is None:
+        raise UsageError("an MVN stream carries the body's T-pose (its scale packets): this motion has no rest_origins")
+    origins = np.asarray(motion.rest_origins, dtype=np.float64)
+    if origins.shape != (len(MVN_SEGMENTS), 3):
+        raise UsageError(f"rest_origins are ({len(MVN_SEGMENTS)}, 3) for the MVN segments, not {origins.shape}")
     return origins
 
 
-def _scale_points() -> list[tuple[int, int, str, int, np.ndarray]]:
+def _scale_points(origins: np.ndarray) -> list[tuple[int, int, str, int, np.ndarray]]:
     """Points of each segment relative to its origin: local id 1 = the origin (its joint to the parent),
     then the joints to its children, in MVNX order (so Pelvis's local ids follow MVNX's point list)."""
-    origins = _tpose_origins()
     points = []
     for s, name in enumerate(MVN_SEGMENTS):
         own = JOINT_OF_SEGMENT.get(name, "pHipOrigin")
@@ -982,9 +982,9 @@ def _scale_points() -> list[tuple[int, int, str, int, np.ndarray]]:
     return points
 
 
-def _joint_point_ids(multiplier: int = 256) -> tuple[list[int], list[int], list[int]]:
+def _joint_point_ids(origins: np.ndarray, multiplier: int = 256) -> tuple[list[int], list[int], list[int]]:
     """Per joint (child segment index): parent point id, child point id (local 1 = origin)."""
-    pts = _scale_points()
+    pts = _scale_points(origins)
     lookup = {(seg, label): local for seg, local, label, _, _ in pts}
     parents, children, child_index = [], [], []
     for c in range(1, len(MVN_SEGMENTS)):
@@ -1016,15 +1016,15 @@ def encode_motion(motion: BodyMotion, *, types: Sequence[str] = ("02",), rate_hz
     if tracker_layout not in TRACKER_LAYOUTS:
         raise UsageError(f"tracker_layout must be 44 or 68, not {tracker_layout!r}")
     if rate_hz is not None and abs(rate_hz - motion.rate_hz) > 1e-6 * rate_hz:
-        motion = resample(motion, rate_hz)
+        motion = motion.at_rate(rate_hz)
     unit = 1.0 / POSITION_UNITS[position_unit]
     S = len(MVN_SEGMENTS)
     ids = np.arange(1, S + 1)
     tracker_idx = [MVN_SEGMENTS.index(n) for n in trackers]
-    parents_pid, children_pid, joint_child = _joint_point_ids()
+    origins = _tpose_origins(motion)
+    parents_pid, children_pid, joint_child = _joint_point_ids(origins)
     t0 = float(motion.time_s[0])
     out: list[tuple[int, bytes]] = []
-    origins = _tpose_origins()
 
     for c in range(characters):
         common = dict(character_id=c, max_datagram_size=max_datagram_size)
@@ -1035,7 +1035,7 @@ def encode_motion(motion: BodyMotion, *, types: Sequence[str] = ("02",), rate_hz
             segs = [(n, origins[i] * unit) for i, n in enumerate(MVN_SEGMENTS)]
             out.append((0, encode_datagrams("13", encode_scale(segs, ()), len(segs), sample_counter=0,
                                             time_code_ms=0, **common)[0]))
-            pts = _scale_points()
+            pts = _scale_points(origins)
             for start in range(0, len(pts), 12):  # point subsets small enough for one datagram each
                 chunk = [(s, p, n, f, xyz * unit) for s, p, n, f, xyz in pts[start:start + 12]]
                 out += [(0, d) for d in encode_datagrams("13", encode_scale((), chunk), len(chunk), sample_counter=0,

@@ -63,7 +63,7 @@ from core.errors import UsageError
 from core.rotations import matrix_to_quat, quat_conjugate, quat_multiply, quat_rotate
 from core.samples import DeviceMessage, Sample
 from devices.base import Decoded, DecoderBase, SequenceTracker
-from devices.simulate import BodyMotion, resample
+from core.body_motion import BodyMotion
 
 KIND = "slimevr"
 DEFAULT_PORT = 6969  # SlimeVR-Server trackers port
@@ -612,7 +612,7 @@ def encode_motion(motion: BodyMotion, *, segments: tuple[str, ...] = ("Pelvis", 
     if not segments:
         raise UsageError("encode_motion needs at least one segment")
     if abs(motion.rate_hz - rate_hz) > 1e-6:
-        motion = resample(motion, rate_hz)
+        motion = motion.at_rate(rate_hz)
     idx = [motion.segment_index(s) for s in segments]
     q = motion.quaternion[:, idx]  # (T, S, 4), world = the firmware's Z-up frame
     lin = quat_rotate(quat_conjugate(q), motion.free_acceleration[:, idx])  # sensor frame, no gravity

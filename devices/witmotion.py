@@ -41,7 +41,7 @@ from core.rotations import matrix_to_quat, quat_from_zyx_euler, quat_multiply, q
 from core.samples import DeviceMessage, Sample
 from devices.ahrs import OrientationFilter
 from devices.base import Decoded, DecoderBase, FixedFrameScanner, SequenceTracker
-from devices.simulate import BodyMotion, resample
+from core.body_motion import BodyMotion
 
 KIND = "witmotion"
 DEFAULT_BAUD = 9600  # bare boards (WT901 datasheet default); enclosed / USB units ship at 115200
@@ -562,7 +562,7 @@ def encode_motion(motion: BodyMotion, *, segment: str = "RightForeArm", rate_hz:
     if rate_hz * len(types) * PACKET_LEN * BITS_PER_BYTE_ON_WIRE > baud:
         raise UsageError(f"{len(types)} packets at {rate_hz} Hz do not fit {baud} baud")
     if abs(motion.rate_hz - rate_hz) > 1e-6 * rate_hz:
-        motion = resample(motion, rate_hz)
+        motion = motion.at_rate(rate_hz)
     s = motion.segment_index(segment)
     q = motion.quaternion[:, s]
     ypr = quat_to_euler("ZYX", q)

@@ -1080,19 +1080,17 @@ def encode_motion(motion, *, segment: str = "Pelvis", rate_hz: float = 400.0, pr
                   frame: str = "ENU", fields: Sequence[str] = DEFAULT_FIELDS,
                   counter_start: int = COUNTER_START,
                   sample_time_fine_start: int = SAMPLE_TIME_FINE_START) -> list[tuple[int, bytes]]:
-    """MTData2 frames of an MTi on ``segment`` of ``motion`` (devices.simulate.BodyMotion), at
+    """MTData2 frames of an MTi on ``segment`` of ``motion`` (core.body_motion.BodyMotion), at
     ``rate_hz``, in the device's ``frame`` and ``precision``: [(time_ns since start, frame bytes)].
 
     delta_q is the sensor-frame rotation over one period (q_{k-1}^-1 q_k); delta_v the specific
     force integrated over the period (the MTi's strapdown increments, as in the real recording where
     delta_v = acceleration / 400 Hz).
     """
-    from devices.simulate import resample
-
     for name in fields:
         data_id(name, precision=precision, frame=frame)  # validates names, precision and frame
     if abs(motion.rate_hz - rate_hz) > 1e-6 * rate_hz:
-        motion = resample(motion, rate_hz)
+        motion = motion.at_rate(rate_hz)
     s = motion.segment_index(segment)
     dt = 1.0 / rate_hz
     quat = motion.quaternion[:, s]

@@ -1,1 +1,1 @@
-"""Body model, calibration and retargeting, time/space alignment with Kinect fits, smoothing."""
+"""Fusion of inertial poses with Kinect SMPL fits: time and space alignment, chair pose, merge, smoothing, metrics. Arrays and Motions in and out; no files."""

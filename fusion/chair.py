@@ -1,32 +1,27 @@
-"""The chair: its per-frame fitted poses, one robust pose for the session, its surface and contacts.
+"""The chair: one robust pose for the session from its per-frame fitted poses, and its contacts.
 
 The chair is static during a capture session (COUCH supplementary 1.2: the fitted 6-D pose is
 averaged over the session), so the per-frame fits are noisy observations of one pose, a few of
 them badly wrong (occlusion, a mis-placed keypoint). A pose maps mesh coordinates into the scene:
-x_scene = rotation @ x_mesh + translation, metres, the scene (Kinect) frame.
+x_scene = rotation @ x_mesh + translation, metres, the scene (Kinect) frame. The per-frame poses
+are body.fits.ChairPoses (read by ingest.chairs, which also samples the mesh surface).
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from core.conventions import QUATERNION_NORM_TOLERANCE
 from core.errors import InputError, UsageError
-from core.files import load_npz
 from core.rotations import (
     matrix_to_quat,
     quat_to_axis_angle,
     quat_to_euler,
-    quat_to_matrix,
 )
-from fusion.skeleton import JOINT_COUNT, JOINT_INDEX, axis_angle_to_matrix
+from body.fits import ChairPoses
+from body.skeleton import JOINT_COUNT, JOINT_INDEX, axis_angle_to_matrix
 
-ROTATION_KEYS = ("rotation", "quaternion", "rotvec")
-ORTHONORMAL_TOLERANCE = 1e-3  # |R^T R - I| and |det R - 1| above this: not a rotation (float32 files are ~1e-6)
 # Inliers of the averaged pose: within INLIER_MEDIANS median residuals (a chi-3 residual's 99th
 # percentile is 2.2 medians), but never stricter than the floors (noise-free fits have median 0).
 INLIER_MEDIANS = 2.5
@@ -34,9 +29,6 @@ INLIER_FLOOR_DEG = 0.5
 INLIER_FLOOR_M = 0.005
 WEISZFELD_ITERATIONS = 100
 WEISZFELD_TOLERANCE = 1e-12  # rad or m: a step below this ends the iteration
-MESH_SAMPLES = 5000  # surface points sampled on a mesh: ~1 cm spacing on a chair's ~2.5 m^2 surface
-MESH_SEED = 0
-MAX_CHAIR_EXTENT_M = 5.0  # a chair larger than this is a mesh in mm or cm, not metres
 
 # Joints that touch a chair: the pelvis and hip joints (the seat), the spine (the backrest: spine1
 # lumbar, spine2 and spine3 thoracic), the elbows and forearm ends (armrests), the wrists and hands
@@ -54,140 +46,6 @@ CHAIR_CONTACT_JOINTS = tuple(JOINT_INDEX[name] for name in (
 CHAIR_CONTACT_THRESHOLD_M = 0.10
 
 
-# ---- per-frame poses ------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class ChairPoses:
-    """Per-frame fitted poses of the chair mesh, on the Kinect clock.
-
-    time (F,) s; rotation (F, 3, 3) mesh -> scene; translation (F, 3) m; valid (F,) bool (invalid
-    frames hold the identity and zeros).
-    """
-
-    time: np.ndarray
-    rotation: np.ndarray
-    translation: np.ndarray
-    valid: np.ndarray
-
-    @property
-    def frame_count(self) -> int:
-        return int(self.time.shape[0])
-
-
-def _frame_rotation(where: str, frame: int, encoding: str, value) -> np.ndarray:
-    """One frame's rotation from its encoding -> (3, 3); InputError naming the frame when bad."""
-    shape = {"rotation": (3, 3), "quaternion": (4,), "rotvec": (3,)}[encoding]
-    try:
-        v = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputError(f"{where}: frame {frame}: {encoding} is not numeric") from None
-    if v.shape != shape:
-        raise InputError(f"{where}: frame {frame}: {encoding} must have shape {shape}, not {v.shape}")
-    if not np.all(np.isfinite(v)):
-        raise InputError(f"{where}: frame {frame}: {encoding} is not finite")
-    if encoding == "quaternion":
-        norm = float(np.linalg.norm(v))
-        if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
-            raise InputError(f"{where}: frame {frame}: quaternion (w, x, y, z) has norm {norm:.4f}, not 1")
-        return quat_to_matrix(v / norm)
-    if encoding == "rotvec":
-        return axis_angle_to_matrix(v)
-    error = max(float(np.abs(v.T @ v - np.eye(3)).max()), abs(float(np.linalg.det(v)) - 1.0))
-    if error > ORTHONORMAL_TOLERANCE:
-        raise InputError(f"{where}: frame {frame}: the rotation matrix is not a rotation (orthonormality "
-                         f"or determinant off by {error:.3g})")
-    u, _, vt = np.linalg.svd(v)  # the nearest rotation: removes the file's rounding
-    return u @ vt
-
-
-def _assemble(where: str, times, translations, encodings, rotations, valid) -> ChairPoses:
-    f = len(times)
-    if f == 0:
-        raise InputError(f"{where}: no chair pose frame")
-    t = np.asarray(times, dtype=np.float64)
-    if t.shape != (f,) or not np.all(np.isfinite(t)):
-        bad = int(np.argmin(np.isfinite(t))) if t.shape == (f,) else 0
-        raise InputError(f"{where}: frame {bad}: time must be a finite number of seconds")
-    steps = np.diff(t)
-    if np.any(steps <= 0):
-        raise InputError(f"{where}: frame {int(np.argmax(steps <= 0)) + 1}: times must increase")
-    ok = np.ones(f, bool) if valid is None else np.asarray(valid, dtype=bool)
-    rot = np.tile(np.eye(3), (f, 1, 1))
-    trans = np.zeros((f, 3))
-    for i in range(f):
-        if not ok[i]:
-            continue  # an invalid frame may hold anything (NaN from a failed fit)
-        tr = np.asarray(translations[i], dtype=np.float64)
-        if tr.shape != (3,) or not np.all(np.isfinite(tr)):
-            raise InputError(f"{where}: frame {i}: translation must be 3 finite metres, not {tr.tolist()}")
-        trans[i] = tr
-        rot[i] = _frame_rotation(where, i, encodings[i], rotations[i])
-    return ChairPoses(t, rot, trans, ok)
-
-
-def _encoding_of(where: str, keys) -> str:
-    present = [k for k in ROTATION_KEYS if k in keys]
-    if len(present) != 1:
-        raise InputError(f"{where}: needs exactly one of {', '.join(ROTATION_KEYS)}, found "
-                         f"{', '.join(present) or 'none'}")
-    return present[0]
-
-
-def load_chair_poses(path) -> ChairPoses:
-    """Per-frame chair poses (mesh -> scene) from an .npz or a .json file.
-
-    .npz keys: ``time`` (F,) s on the Kinect clock; ``translation`` (F, 3) m; the rotation as exactly
-    one of ``rotation`` (F, 3, 3) matrices, ``quaternion`` (F, 4) (w, x, y, z) or ``rotvec`` (F, 3)
-    axis-angle rad; optional ``valid`` (F,) bool (default all true).
-    .json: a list (or {"frames": [...]}) of objects {"time": s, "translation": [x, y, z],
-    one of "rotation": [[3], [3], [3]] (row-major) | "quaternion": [w, x, y, z] | "rotvec": [x, y, z],
-    optional "valid": bool}.
-    A pose maps mesh points into the scene: x_scene = R x_mesh + t. Frames marked invalid may hold
-    NaN (they are ignored). InputError naming the file and the frame for a wrong shape, a non-finite
-    value in a valid frame, a quaternion of non-unit norm, a matrix that is not a rotation, or
-    times that do not increase.
-    """
-    path = Path(path)
-    where = str(path)
-    if path.suffix.lower() == ".npz":
-        arrays = load_npz(path, "chair pose npz")
-        for key in ("time", "translation"):
-            if key not in arrays:
-                raise InputError(f"{where}: key {key!r} is missing")
-        encoding = _encoding_of(where, arrays)
-        t = np.asarray(arrays["time"])
-        f = t.shape[0] if t.ndim == 1 else -1
-        for key in ("translation", encoding) + (("valid",) if "valid" in arrays else ()):
-            if t.ndim != 1 or arrays[key].shape[:1] != (f,):
-                raise InputError(f"{where}: key {key!r} has shape {arrays[key].shape}, the times {t.shape}: "
-                                 "every key needs one row per frame")
-        return _assemble(where, t, arrays["translation"], [encoding] * f, arrays[encoding], arrays.get("valid"))
-    if path.suffix.lower() == ".json":
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise InputError(f"{where}: no such file") from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise InputError(f"{where}: not readable JSON ({exc})") from None
-        frames = data.get("frames") if isinstance(data, dict) else data
-        if not isinstance(frames, list):
-            raise InputError(f"{where}: expected a list of frames (or {{\"frames\": [...]}})")
-        times, translations, encodings, rotations, valid = [], [], [], [], []
-        for i, frame in enumerate(frames):
-            if not isinstance(frame, dict) or "time" not in frame or "translation" not in frame:
-                raise InputError(f"{where}: frame {i}: needs an object with time, translation and a rotation")
-            encoding = _encoding_of(f"{where}: frame {i}", frame)
-            try:
-                times.append(float(frame["time"]))
-            except (TypeError, ValueError):
-                raise InputError(f"{where}: frame {i}: time is not a number") from None
-            translations.append(frame["translation"])
-            encodings.append(encoding)
-            rotations.append(frame[encoding])
-            valid.append(bool(frame.get("valid", True)))
-        return _assemble(where, times, translations, encodings, rotations, valid)
-    raise InputError(f"{where}: chair poses must be an .npz or a .json file")
-
-
 # ---- the session's pose ---------------------------------------------------------------------------
 def _log_relative(base: np.ndarray, rotations: np.ndarray) -> np.ndarray:
     """(3, 3), (F, 3, 3) -> (F, 3) rotation vectors of base^T R_i (the tangent space at base)."""
@@ -195,8 +53,8 @@ def _log_relative(base: np.ndarray, rotations: np.ndarray) -> np.ndarray:
 
 
 def rotation_median(rotations: np.ndarray) -> np.ndarray:
-    """Geodesic L1 median of (F, 3, 3) rotations (fusion.so3.rotation_median)."""
-    from fusion import so3
+    """Geodesic L1 median of (F, 3, 3) rotations (body.so3.rotation_median)."""
+    from body import so3
 
     return so3.rotation_median(np.ascontiguousarray(np.moveaxis(rotations, 0, -1)), WEISZFELD_ITERATIONS,
                                WEISZFELD_TOLERANCE)
@@ -293,40 +151,6 @@ def average_chair_pose(poses: ChairPoses) -> ChairPose:
 
 
 # ---- the mesh and contacts ------------------------------------------------------------------------
-def load_chair_mesh(path, *, samples: int = MESH_SAMPLES, seed: int = MESH_SEED) -> np.ndarray:
-    """Surface points (P, 3) m in mesh coordinates of a chair mesh (.ply, .obj, ... anything
-    open3d reads) or point cloud: the vertices plus ``samples`` points sampled uniformly on the
-    triangles (seeded: the same file gives the same points), so a sparse mesh with large faces
-    still has points near every part of its surface. A point cloud gives its points.
-    InputError for a missing, unreadable or empty file, non-finite vertices, or a chair larger
-    than MAX_CHAIR_EXTENT_M (a mesh in millimetres or centimetres: convert it to metres).
-    """
-    import open3d as o3d
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such chair mesh file")
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        mesh = o3d.io.read_triangle_mesh(str(path))
-        vertices = np.asarray(mesh.vertices, dtype=np.float64)
-        if vertices.size == 0:
-            vertices = np.asarray(o3d.io.read_point_cloud(str(path)).points, dtype=np.float64)
-        if vertices.size == 0:
-            raise InputError(f"{path}: not a readable mesh or point cloud, or it has no vertices")
-        if not np.all(np.isfinite(vertices)):
-            raise InputError(f"{path}: vertex {int(np.argmin(np.isfinite(vertices).all(axis=1)))} is not finite")
-        points = vertices
-        if len(mesh.triangles) > 0 and samples > 0:
-            o3d.utility.random.seed(int(seed))
-            sampled = np.asarray(mesh.sample_points_uniformly(number_of_points=int(samples)).points)
-            points = np.concatenate([vertices, sampled])
-    extent = float(np.max(points.max(axis=0) - points.min(axis=0)))
-    if extent > MAX_CHAIR_EXTENT_M:
-        raise InputError(f"{path}: the chair is {extent:.1f} units across: chair meshes are in metres "
-                         "(is this one in millimetres or centimetres?)")
-    return points
-
-
 def chair_contacts(joints: np.ndarray, chair_points_scene: np.ndarray, *,
                    threshold_m: float | np.ndarray = CHAIR_CONTACT_THRESHOLD_M,
                    joints_considered=CHAIR_CONTACT_JOINTS) -> np.ndarray:

@@ -23,12 +23,13 @@ import numpy as np
 
 from core.errors import InputError, UsageError
 from fusion import merge as merging
+from body.sampling import sample_linear, sample_rotations, sampling
 from fusion.align import RigidTransform, estimate_drift, estimate_rigid, yaw_matrix
-from fusion.contacts import contact_points, detect_contacts
-from fusion.motion import Motion, smplh_to_smpl
+from body.contacts import contact_points, detect_contacts
+from body.motion import Motion, smplh_to_smpl
 from core.conventions import SMPL_JOINTS
-from fusion.skeleton import JOINT_COUNT, Skeleton, forward_kinematics, local_from_global, pose_to_matrices
-from fusion.so3 import CHUNK_FRAMES, matrices_to_axis_angle
+from body.skeleton import JOINT_COUNT, Skeleton, forward_kinematics, local_from_global, pose_to_matrices
+from body.so3 import CHUNK_FRAMES, matrices_to_axis_angle
 from fusion.solve import (FixedLagSmoother, Problem, SmoothingWeights, SolverSettings, contact_targets,
                           solve_offline)
 from fusion.sync import TimeSync, estimate_time_sync, user_time_sync
@@ -130,7 +131,7 @@ def segment_offsets(inertial_local: np.ndarray, kinect_local: np.ndarray) -> tup
     mounted off its segment's axes), as the geodesic L1 median of G_kinect^T G_inertial over the frames
     given (robust to bad fits). Local rotations (F, 24, 3, 3) of frames where both are valid, the
     inertial root already in the scene frame. Returns (C (24, 3, 3), report: angle per joint, deg)."""
-    from fusion import so3
+    from body import so3
 
     g_imu = forward_kinematics(Skeleton(np.zeros((JOINT_COUNT, 3))), inertial_local).rotations
     g_kin = forward_kinematics(Skeleton(np.zeros((JOINT_COUNT, 3))), kinect_local).rotations
@@ -171,14 +172,14 @@ def fuse(imu: Motion, fits, options: FuseOptions = FuseOptions(), *, skeleton: S
          chair_poses=None, chair_points: np.ndarray | None = None,
          progress: Callable[[int, int], None] | None = None) -> FuseResult:
     """Fuse ``imu`` (a Motion on the inertial clock, in the inertial world) with ``fits``
-    (ingest.smpl_fits.KinectFits on the Kinect clock, in the scene frame).
+    (body.fits.KinectFits on the Kinect clock, in the scene frame).
 
-    skeleton: the body both are read with (default: the inertial Motion's own, fusion.retarget.
-    skeleton_from_motion). chair_poses: fusion.chair.ChairPoses; chair_points: (P, 3) chair surface
+    skeleton: the body both are read with (default: the inertial Motion's own, body.retarget.
+    skeleton_from_motion). chair_poses: body.fits.ChairPoses; chair_points: (P, 3) chair surface
     points in the chair's mesh frame (in the scene frame when no poses are given).
     progress(done, total) is called as frames are smoothed."""
     from fusion import metrics
-    from fusion.retarget import skeleton_from_motion
+    from body.retarget import skeleton_from_motion
 
     started = _time.perf_counter()
     timings: dict = {}
@@ -220,15 +221,15 @@ def fuse(imu: Motion, fits, options: FuseOptions = FuseOptions(), *, skeleton: S
         raise UsageError(f"--fps must be positive, not {options.fps}")
     count = int(np.floor((stop - start) * fps + 1e-9)) + 1
     grid = start + np.arange(count) / fps
-    s_imu = merging.sampling(imu.time, imu.valid, sync.to_imu(grid), 1.5 / imu_rate)
-    inertial_local = merging.sample_rotations(imu_local, s_imu)
-    inertial_trans = merging.sample_linear(imu.trans, s_imu)
+    s_imu = sampling(imu.time, sync.to_imu(grid), imu.valid, 1.5 / imu_rate)
+    inertial_local = sample_rotations(imu_local, s_imu)
+    inertial_trans = sample_linear(imu.trans, s_imu)
     nearest = np.where(s_imu.alpha < 0.5, s_imu.i0, s_imu.i1)
     flags = imu.foot_contacts[nearest]
     gap = options.kinect_max_gap_s if options.kinect_max_gap_s is not None else 2.5 / fit_rate
-    s_fit = merging.sampling(fits.time, fit_valid, grid, gap)
-    kinect_local = merging.sample_rotations(fit_local, s_fit)
-    kinect_trans = merging.sample_linear(fit_trans, s_fit)
+    s_fit = sampling(fits.time, grid, fit_valid, gap)
+    kinect_local = sample_rotations(fit_local, s_fit)
+    kinect_trans = sample_linear(fit_trans, s_fit)
     kinect_ok = s_fit.ok
     kinect_joints = joint_positions(skeleton, kinect_local, kinect_trans)
 

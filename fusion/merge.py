@@ -18,7 +18,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.conventions import SMPL_JOINTS
-from fusion import so3
 
 PROVENANCE_NAMES = ("fused", "inertial_only", "kinect_only", "interpolated")
 FUSED, INERTIAL_ONLY, KINECT_ONLY, INTERPOLATED = range(4)
@@ -62,50 +61,6 @@ class Merged:
 
     def counts(self) -> dict:
         return {name: int((self.provenance == i).sum()) for i, name in enumerate(PROVENANCE_NAMES)}
-
-
-# ---- sampling a sequence at other times ---------------------------------------------------------------
-@dataclass(frozen=True)
-class Sampling:
-    """Where query times fall in a sequence's valid frames: i0, i1 neighbours, alpha, and ok (inside
-    the valid frames and no gap longer than max_gap_s between the neighbours)."""
-
-    i0: np.ndarray
-    i1: np.ndarray
-    alpha: np.ndarray
-    ok: np.ndarray
-
-
-def sampling(time: np.ndarray, valid: np.ndarray, query: np.ndarray, max_gap_s: float) -> Sampling:
-    """Interpolation positions of ``query`` among the valid frames of ``time``."""
-    idx = np.flatnonzero(valid)
-    if idx.size == 0:
-        z = np.zeros(query.shape, int)
-        return Sampling(z, z, np.zeros(query.shape), np.zeros(query.shape, bool))
-    tv = time[idx]
-    k = np.clip(np.searchsorted(tv, query, side="right") - 1, 0, max(idx.size - 2, 0))
-    k1 = np.minimum(k + 1, idx.size - 1)
-    span = tv[k1] - tv[k]
-    alpha = np.where(span > 0, (query - tv[k]) / np.where(span > 0, span, 1.0), 0.0)
-    inside = (query >= tv[0] - 1e-9) & (query <= tv[-1] + 1e-9)
-    ok = inside & (span <= max_gap_s + 1e-9)
-    return Sampling(idx[k], idx[k1], np.clip(alpha, 0.0, 1.0), ok)
-
-
-def sample_rotations(rotations: np.ndarray, s: Sampling) -> np.ndarray:
-    """(N, J, 3, 3) at the sampling positions -> (T, J, 3, 3), slerp per joint."""
-    out = np.empty((s.i0.size,) + rotations.shape[1:])
-    for a in range(0, s.i0.size, so3.CHUNK_FRAMES):  # cache-sized pieces: an hour's arrays are ~400 MB each
-        b = min(a + so3.CHUNK_FRAMES, s.i0.size)
-        r0 = so3.to_component_major(rotations[s.i0[a:b]])
-        r1 = so3.to_component_major(rotations[s.i1[a:b]])
-        out[a:b] = so3.from_component_major(so3.slerp(r0, r1, s.alpha[a:b]))
-    return out
-
-
-def sample_linear(values: np.ndarray, s: Sampling) -> np.ndarray:
-    a = s.alpha.reshape((-1,) + (1,) * (values.ndim - 1))
-    return values[s.i0] * (1.0 - a) + values[s.i1] * a
 
 
 # ---- the merge ---------------------------------------------------------------------------------------

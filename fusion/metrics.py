@@ -2,8 +2,8 @@
 skating, jitter. Used by the fuse report and by benchmarks/fusion.py.
 
 Shapes: joints (T, 24, 3) m in one world frame; poses (T, 72) axis-angle local rotations (SMPL's
-layout, fusion/skeleton.py) or the same as (T, 24, 3, 3) rotation matrices; contacts (T, 4) bool in core.conventions.FOOT_CONTACTS order, where a
-heel is the ankle joint and a toe the foot joint (fusion.contacts.contact_points); time (T,) s,
+layout, body/skeleton.py) or the same as (T, 24, 3, 3) rotation matrices; contacts (T, 4) bool in core.conventions.FOOT_CONTACTS order, where a
+heel is the ankle joint and a toe the foot joint (body.contacts.contact_points); time (T,) s,
 strictly increasing. Results are plain floats in the unit the name says (cm, deg, m/s^3).
 
 Bad input: mismatched shapes or lengths raise UsageError (a caller's mistake); non-finite values,
@@ -15,8 +15,8 @@ from __future__ import annotations
 import numpy as np
 from core.conventions import CM, DEG
 from core.errors import InputError, UsageError
-from fusion import so3
-from fusion.contacts import contact_points
+from body import so3
+from body.contacts import contact_points
 
 JOINTS = 24
 POSE_DIM = 3 * JOINTS

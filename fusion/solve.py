@@ -24,7 +24,7 @@ matrix, vectorised over frames. Preconditioner: on long windows the exact per-ax
 along time (fusion.solve._Window.banded_preconditioner: the smoothness terms tie frames over many
 steps, which a per-frame preconditioner leaves to CG), on the online smoother's short windows a 3x3
 block-Jacobi per joint and frame. All arrays are component-major (joint, component, frame) like
-fusion.skeleton's FK kernel. Long sequences are cut into overlapping windows (memory bounded, cost
+body.skeleton's FK kernel. Long sequences are cut into overlapping windows (memory bounded, cost
 linear in length), solved by worker processes side by side and cross-faded where they meet.
 
 Online: FixedLagSmoother runs the same objective over a sliding window, the oldest frames held at the
@@ -39,9 +39,9 @@ import numpy as np
 
 from core.conventions import FOOT_CONTACTS, SMPL_PARENTS
 from core.errors import UsageError
-from fusion.contacts import CONTACT_JOINTS
-from fusion.skeleton import JOINT_COUNT, fk_component_major
-from fusion.so3 import (cross as _cross, inv3_sym as _inv3_sym, matmul as _matmul, matvec as _matvec, so3_exp,
+from body.contacts import CONTACT_JOINTS
+from body.skeleton import JOINT_COUNT, fk_component_major
+from body.so3 import (cross as _cross, inv3_sym as _inv3_sym, matmul as _matmul, matvec as _matvec, so3_exp,
                         so3_log, tmatmul as _tmatmul, tmatvec as _tmatvec)
 
 PARENTS = SMPL_PARENTS
@@ -127,7 +127,7 @@ class SolverSettings:
 class Problem:
     """Observations for the objective, T frames (module docstring).
 
-    time: (T,) s, uniform step. offsets: (24, 3) skeleton offsets (fusion.skeleton.Skeleton.offsets).
+    time: (T,) s, uniform step. offsets: (24, 3) skeleton offsets (body.skeleton.Skeleton.offsets).
     rotations: (T, 24, 3, 3) observed local rotations O; rotation_weight: (T, 24) >= 0.
     positions: (T, 24, 3) m position targets q (NaN where none); position_weight: (T, 24) >= 0.
     foot_targets: (T, 4, 3) m, FOOT_CONTACTS order (NaN where none); foot_weight: (T, 4) >= 0.

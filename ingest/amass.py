@@ -12,14 +12,14 @@ AMASS ships one npz per sequence (no pickles needed for the arrays it holds):
 Layouts (the joint orders of SMPL-X, vchoutas/smplx joint_names.py, and of SMPL+H): SMPL-X joints
 0..21 are SMPL's body joints with SMPL's parents; then jaw (22), left and right eye (23, 24), then 15
 joints per hand, left first, each hand index1-3, middle1-3, pinky1-3, ring1-3, thumb1-3: the finger
-order of SMPL+H (fusion/motion.py). So SMPL-X -> our SMPL+H layout is poses[:, :66] followed by
+order of SMPL+H (body/motion.py). So SMPL-X -> our SMPL+H layout is poses[:, :66] followed by
 poses[:, 75:165] (the jaw and eyes dropped); SMPL+H is taken as it is; SMPL (72) too. The finger
 rotations are carried over as stored, relative to each model's own zero hand pose (AMASS's SMPL+H
 and SMPL-X hands are flat at zero; a model whose zero is MANO's mean hand would differ there).
 
 Frames: poses are AMASS's (the root rotation maps SMPL's Y-up body into the Z-up world), exactly
 the Motion's convention, so nothing is rotated. Time = frame index / frame rate. Joints come from
-forward kinematics on the skeleton the caller chooses (ingest.convert: default a 1.75 m body, or
+forward kinematics on the skeleton the caller chooses (ingest.motion_files: default a 1.75 m body, or
 ``smpl:PATH`` for the subject's own model with the file's betas; with a model file, pelvis =
 trans + J0 as in SMPL, so AMASS's own joints are reproduced).
 
@@ -36,8 +36,8 @@ import numpy as np
 
 from core.errors import InputError
 from core.files import finite_floats
-from fusion.motion import GENDERS, SMPL_POSE_DIM, SMPLH_POSE_DIM, Motion, smplh_to_smpl
-from fusion.skeleton import Skeleton, forward_kinematics, skeleton_from_height
+from body.motion import GENDERS, SMPL_POSE_DIM, SMPLH_POSE_DIM, Motion, smplh_to_smpl
+from body.skeleton import Skeleton, forward_kinematics, skeleton_from_height
 
 SMPLX_POSE_DIM = 165
 BODY_DIM = 66  # root + 21 body joints, the part all three models share

@@ -16,8 +16,8 @@ import numpy as np
 from core.files import atomic_output
 from core.conventions import SMPL_JOINTS
 from core.rotations import matrix_to_quat, quat_canonical
-from fusion.motion import Motion
-from fusion.skeleton import Skeleton, forward_kinematics
+from body.motion import Motion
+from body.skeleton import Skeleton, forward_kinematics
 
 POSITION_AXES = ("x", "y", "z")
 QUATERNION_FIELDS = ("qw", "qx", "qy", "qz")

@@ -59,12 +59,11 @@ from xml.sax.saxutils import escape, quoteattr
 import numpy as np
 
 from core.files import atomic_output
-from core.conventions import MVN_SEGMENTS, NS_PER_S
+from core.conventions import MVN_PARENTS, MVN_SEGMENTS, NS_PER_S
 from core.errors import UsageError
 from core.samples import Sample
 from devices.mvn import FINGER_NAMES, JOINT_OF_SEGMENT, PROP_NAMES
 from devices.mvn import KIND as MVN_KIND
-from devices.simulate import MVN_PARENTS
 from ingest.mvnx import NAMESPACE
 
 MVNX_VERSION = "4"

@@ -9,7 +9,7 @@ One frame folder per Kinect frame, named by its time: ``t0003.033`` is 3.033 s. 
 fitting runs of that frame (BEHAVE ships fit01 and the refined fit02); one run is read for the whole
 sequence, by default the highest-numbered one found. ``person_fit.pkl`` is a pickled dict with
 ``pose`` (72 SMPL or 156 SMPL+H axis-angle), ``betas`` (B,) and ``trans`` (3,) m (other keys, such as
-BEHAVE's ``score``, are ignored). It is read with fusion.smpl_model's restricted unpickler: a pickle
+BEHAVE's ``score``, are ignored). It is read with body.smpl_model's restricted unpickler: a pickle
 that names any global beyond numpy arrays is refused before anything in it runs.
 
 A frame folder without the chosen fit, and a time missing from the sequence's regular frame grid,
@@ -24,16 +24,15 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from core.files import finite_floats, load_npz
 from core.errors import InputError, UsageError
-from fusion.motion import GENDERS, SMPL_POSE_DIM, SMPLH_POSE_DIM, Motion, smplh_to_smpl
-from fusion.skeleton import Skeleton, forward_kinematics, skeleton_from_height
-from fusion.smpl_model import restricted_load
+from body.fits import KinectFits
+from body.motion import GENDERS, SMPL_POSE_DIM, SMPLH_POSE_DIM
+from body.smpl_model import restricted_load
 
 FRAME_FOLDER = re.compile(r"^t(\d+)\.(\d{3})$")  # t<seconds>.<milliseconds>, BEHAVE's frame names
 FIT_FOLDER = re.compile(r"^fit(\d+)$")
@@ -42,49 +41,6 @@ FIT_FILES = ("person_fit.pkl",)  # BEHAVE's name of the per-frame SMPL fit
 MAX_BETAS = 300  # SMPL-X ships 300 shape components, the most of any SMPL-family model
 # A gap in the frame times longer than this many nominal steps holds missing frames.
 GAP_STEPS = 1.5
-PROVENANCE_NAMES = ("measured", "missing")
-
-
-@dataclass(frozen=True)
-class KinectFits:
-    """T frames of SMPL fits.
-
-    time: (T,) s, increasing. poses: (T, 72) or (T, 156) axis-angle rad. trans: (T, 3) m.
-    betas: (T, B) per-frame shape (the folder layout fits each frame's own shape).
-    valid: (T,) bool. source: (T,) file of each frame ("" for a missing one). gender: of the model.
-    """
-
-    time: np.ndarray
-    poses: np.ndarray
-    trans: np.ndarray
-    betas: np.ndarray
-    valid: np.ndarray
-    source: tuple[str, ...]
-    gender: str = "neutral"
-    origin: str = ""
-
-    @property
-    def frame_count(self) -> int:
-        return int(self.time.shape[0])
-
-    @property
-    def shape_betas(self) -> np.ndarray:
-        """(B,) one shape for the sequence: the median over the valid frames (robust to a bad fit)."""
-        rows = self.betas[self.valid] if self.valid.any() else self.betas
-        return np.median(rows, axis=0)
-
-    def to_motion(self, skeleton: Skeleton | None = None) -> Motion:
-        """A Motion with joints by forward kinematics on ``skeleton`` (default: a 1.75 m body from
-        fusion.skeleton.skeleton_from_height; pass fusion.smpl_model.skeleton_from_smpl(model,
-        self.shape_betas) for the fitted person's own skeleton). Invalid frames stay marked invalid,
-        with provenance "missing"."""
-        skeleton = skeleton or skeleton_from_height(1.75)
-        body = self.poses if self.poses.shape[1] == SMPL_POSE_DIM else smplh_to_smpl(self.poses)
-        joints = forward_kinematics(skeleton, body, self.trans).positions
-        return Motion(poses=self.poses, trans=self.trans, joints=joints, time=self.time,
-                      betas=self.shape_betas, gender=self.gender, valid=self.valid,
-                      source=self.origin, provenance=(~self.valid).astype(np.int8),
-                      provenance_names=PROVENANCE_NAMES)
 
 
 # ---- reading ------------------------------------------------------------------------------------

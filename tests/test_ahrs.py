@@ -10,7 +10,7 @@ import pytest
 from core.conventions import DEG, NS_PER_S, STANDARD_GRAVITY
 from core.rotations import quat_angle_between, quat_rotate, quat_conjugate, quat_to_euler
 from devices.ahrs import MAX_PERIOD_S, AhrsSettings, OrientationFilter
-from devices.simulate import generate_motion
+from sim.segment_motion import generate_motion
 
 CONVERGED_AFTER_S = 4.0  # the Fusion start-up phase is 3 s; one more for the gain to settle
 TRACKING_TOLERANCE_DEG = 5.0
@@ -195,7 +195,7 @@ def test_reset_keeps_settings_and_restarts_the_clock():
 
 def test_filter_learns_the_sample_rate_from_the_device_clock_not_the_nominal_setting():
     from devices.ahrs import OrientationFilter
-    from devices.simulate import generate_motion
+    from sim.segment_motion import generate_motion
 
     motion = generate_motion(2.0, 50.0)
     f = OrientationFilter()  # nominal 100 Hz

@@ -16,12 +16,13 @@ import cli
 from core.conventions import SMPL_JOINTS, SMPL_PARENTS
 from core.errors import InputError
 from core.rotations import matrix_to_quat, quat_to_axis_angle
-from fusion.motion import load_motion
-from fusion.mvn_rig import MVN_BVH_RIG
-from fusion.skeleton import REST_TO_WORLD, skeleton_from_height
+from body.motion import load_motion
+from body.mvn import MVN_BVH_RIG
+from body.skeleton import REST_TO_WORLD, skeleton_from_height
 from ingest.amass import load_amass
 from ingest.bvh import read_bvh
-from ingest.convert import convert_file, input_kind
+from ingest.motion_files import input_kind
+from jobs.convert import convert_file
 
 ROOT_UPRIGHT = quat_to_axis_angle(matrix_to_quat(REST_TO_WORLD))  # standing, facing world +x
 RATE = 120.0

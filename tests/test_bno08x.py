@@ -1,5 +1,5 @@
 """BNO08x UART-RVC codec: the datasheet's worked example, counters, damage, and the simulated board
-against devices.simulate ground truth."""
+against sim.segment_motion ground truth."""
 from __future__ import annotations
 
 import json
@@ -16,7 +16,7 @@ from core.errors import UsageError
 from core.rotations import quat_angle_between, quat_conjugate, quat_rotate
 from core.samples import Sample
 from devices import bno08x as bno
-from devices.simulate import generate_motion
+from sim.segment_motion import generate_motion
 
 HYPOTHESIS = settings(max_examples=200, deadline=None)
 # BNO080 datasheet 1000-3927, section 1.3.5.2: "An example complete message"

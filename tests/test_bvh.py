@@ -1,4 +1,4 @@
-"""BVH reading, writing, FK and unit / up-axis changes (ingest/bvh.py).
+"""BVH reading, writing, FK and unit / up-axis changes (body/rig.py, ingest/bvh.py).
 
 Expected positions are worked out by hand from the BVH rule R = product of the rotation channels
 in file order (column vectors): Rx(90) maps y -> z, Ry(90) maps z -> x, Rz(90) maps x -> y.
@@ -20,16 +20,8 @@ from core.rotations import (
     quat_from_euler,
     quat_to_matrix,
 )
-from ingest.bvh import (
-    Bvh,
-    BvhJoint,
-    convert_up_axis,
-    format_bvh,
-    parse_bvh,
-    read_bvh,
-    scale_bvh,
-    write_bvh,
-)
+from body.rig import Bvh, BvhJoint, convert_up_axis, scale_bvh
+from ingest.bvh import format_bvh, parse_bvh, read_bvh, write_bvh
 
 REAL_BVH = "xsens_upperbody_take.bvh"
 

@@ -1,6 +1,6 @@
-"""Loose-tracker calibration (fusion/calibration.py) and session metadata editing (ingest/session_edit.py).
+"""Loose-tracker calibration (body/calibration.py) and session metadata editing (ingest/session_edit.py).
 
-Ground truth: devices.simulate's segment motion, its first second replaced by a still pose; virtual
+Ground truth: sim.segment_motion's segment motion, its first second replaced by a still pose; virtual
 sensors with known mounting rotations, per-tracker world yaw offsets (trackers without a shared
 north) and one common yaw (trackers with one) see R_sensor = W^-1 R_segment R_mount.
 """
@@ -23,13 +23,13 @@ from core.rotations import (
     quat_normalize,
 )
 from core.samples import Sample
-from devices.simulate import generate_motion
-from fusion.calibration import (
+from sim.segment_motion import generate_motion
+from jobs.calibrate import calibrate_session
+from body.calibration import (
     Calibration,
     TrackerWindow,
     apply_calibration,
     calibrate,
-    calibrate_session,
     fill_untracked,
     heading_of,
     pose_orientations,
@@ -38,7 +38,7 @@ from fusion.calibration import (
     smpl_pose_rotations,
     yaw_quat,
 )
-from fusion.skeleton import REST_TO_WORLD, forward_kinematics, skeleton_from_height
+from body.skeleton import REST_TO_WORLD, forward_kinematics, skeleton_from_height
 from ingest.session import SessionWriter
 from ingest.session_edit import add_session_metadata
 from ingest.session_reader import open_session
@@ -172,7 +172,7 @@ def test_two_trackers_on_one_segment_are_refused():
 def test_pose_joint_positions_put_hands_below_shoulders_in_npose_and_beside_them_in_tpose():
     skel = skeleton_from_height(1.75)
     from core.rotations import quat_to_matrix
-    from fusion.skeleton import local_from_global
+    from body.skeleton import local_from_global
     for pose in ("npose", "tpose"):
         local = local_from_global(quat_to_matrix(smpl_pose_rotations(pose)))
         p = forward_kinematics(skel, local).positions
@@ -382,7 +382,7 @@ def _tracked_rotation_errors_deg(motion, truth_segments, rows=None):
     """Max angle (deg) per tracked segment between the Motion's global joint rotation and the truth's
     segment orientation times REST_TO_WORLD (the rest convention)."""
     from core.rotations import matrix_to_quat
-    from fusion.skeleton import MVN_TO_SMPL, Skeleton
+    from body.skeleton import MVN_TO_SMPL, Skeleton
 
     glob = matrix_to_quat(forward_kinematics(Skeleton(np.zeros((24, 3))), motion.poses).rotations)
     r2w = matrix_to_quat(REST_TO_WORLD)
@@ -398,10 +398,10 @@ def _tracked_rotation_errors_deg(motion, truth_segments, rows=None):
 
 
 def test_shipped_tracker_streams_in_a_session_become_a_motion_through_the_stored_calibration(tmp_path):
-    from devices.simulate import generate_motion
-    from fusion.calibration import TrackerCalibration
-    from fusion.motion import load_motion
-    from ingest.convert import convert_file
+    from sim.segment_motion import generate_motion
+    from body.calibration import TrackerCalibration
+    from body.motion import load_motion
+    from jobs.convert import convert_file
     from tests.test_convert import record_streams
 
     trackers = (("xbus", "Pelvis"), ("witmotion", "RightForeArm"), ("bno08x-rvc", "LeftLowerLeg"))
@@ -433,8 +433,8 @@ def test_shipped_tracker_streams_in_a_session_become_a_motion_through_the_stored
 
 
 def test_calibrate_then_convert_reproduces_the_tracked_segments_and_fills_the_rest(tmp_path):
-    from fusion.motion import load_motion
-    from ingest.convert import convert_file
+    from body.motion import load_motion
+    from jobs.convert import convert_file
 
     motion, still, sensors, truth = _scenario("npose")
     path = _write_session(tmp_path / "s.mcap", sensors, motion.time_s)
@@ -458,9 +458,9 @@ def test_calibrate_then_convert_reproduces_the_tracked_segments_and_fills_the_re
 
 
 def test_a_tracker_gap_longer_than_the_limit_marks_frames_invalid(tmp_path):
-    from fusion.calibration import MAX_GAP_S
-    from fusion.motion import load_motion
-    from ingest.convert import convert_file
+    from body.calibration import MAX_GAP_S
+    from body.motion import load_motion
+    from jobs.convert import convert_file
 
     motion, still, sensors, _ = _scenario("npose")
     path = _write_session(tmp_path / "s.mcap", sensors, motion.time_s)
@@ -490,7 +490,7 @@ def test_a_tracker_gap_longer_than_the_limit_marks_frames_invalid(tmp_path):
 
 
 def test_a_session_without_calibration_or_mvn_stream_says_to_calibrate(tmp_path):
-    from ingest.convert import convert_file
+    from jobs.convert import convert_file
 
     motion, _, sensors, _ = _scenario("npose")
     path = _write_session(tmp_path / "s.mcap", sensors, motion.time_s[:30])

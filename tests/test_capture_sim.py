@@ -1,4 +1,4 @@
-"""fusion.capture_sim: the procedural ground truth and the simulated inertial and Kinect inputs."""
+"""sim.capture: the procedural ground truth and the simulated inertial and Kinect inputs."""
 from __future__ import annotations
 
 import math
@@ -10,13 +10,13 @@ from scipy.spatial.transform import Rotation
 
 from core.conventions import FOOT_CONTACTS
 from core.errors import InputError, UsageError
-from fusion.capture_sim import (
+from sim.capture import (
     Chair, InertialDefects, KinectDefects, chair_points, imu_in_scene, interpolate_motion, real_take,
     simulate_capture, sitting_motion,
 )
-from fusion.contacts import CONTACT_JOINTS, planted_heights
+from body.contacts import CONTACT_JOINTS, planted_heights
 from fusion.metrics import contact_runs, foot_skating_cm, joint_angle_error_deg, mean_jerk
-from fusion.skeleton import forward_kinematics, skeleton_from_height
+from body.skeleton import forward_kinematics, skeleton_from_height
 
 NO_IMU_DEFECTS = InertialDefects(noise_deg=0.0, calibration_error_deg=0.0, yaw_drift_deg_per_min=0.0,
                                  position_drift_cm_per_min=0.0, contact_flip_fraction=0.0)

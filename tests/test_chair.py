@@ -12,15 +12,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from core.errors import InputError
-from fusion.chair import (
-    CHAIR_CONTACT_JOINTS,
-    ChairPoses,
-    average_chair_pose,
-    chair_contacts,
-    load_chair_mesh,
-    load_chair_poses,
-)
-from fusion.skeleton import JOINT_INDEX
+from body.fits import ChairPoses
+from fusion.chair import CHAIR_CONTACT_JOINTS, average_chair_pose, chair_contacts
+from ingest.chairs import load_chair_mesh, load_chair_poses
+from body.skeleton import JOINT_INDEX
 
 TRUE_ROTVEC = np.array([0.1, -0.2, 1.3])
 TRUE_T = np.array([1.0, 2.0, 0.0])

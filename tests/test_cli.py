@@ -9,7 +9,7 @@ import pytest
 
 import cli
 from devices.registry import KINDS
-from devices.streams import stream_path
+from sim.streams import stream_path
 from tests.conftest import ROOT, STREAMS
 
 

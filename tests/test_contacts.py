@@ -9,20 +9,21 @@ import pytest
 from core.conventions import FOOT_CONTACTS
 from core.errors import InputError, UsageError
 from core.rotations import quat_rotate
-from devices.simulate import generate_motion
-from fusion.contacts import (
-    CONTACT_JOINTS, ContactSettings, contacts_from_mvnx, detect_contacts, horizontal_speed, hysteresis,
+from sim.segment_motion import generate_motion
+from body.contacts import (
+    CONTACT_JOINTS, ContactSettings, detect_contacts, horizontal_speed, hysteresis,
     motion_contacts, planted_heights,
 )
-from fusion.motion import Motion
-from fusion.skeleton import JOINT_INDEX, skeleton_from_height
+from body.motion import Motion
+from ingest.mvnx_motion import contacts_from_mvnx
+from body.skeleton import JOINT_INDEX, skeleton_from_height
 
 RATE_HZ = 120.0
 RIGHT_HEEL = FOOT_CONTACTS.index("right_heel")
 
 
 def simulated_feet(start_s: float, duration_s: float, rate_hz: float = RATE_HZ):
-    """Heel and toe tip points of devices.simulate's motion (its own contact geometry), (T, 4, 3)."""
+    """Heel and toe tip points of sim.segment_motion's motion (its own contact geometry), (T, 4, 3)."""
     m = generate_motion(duration_s=duration_s, rate_hz=rate_hz, start_s=start_s)
     q, p = m.quaternion, m.position
     heel = p[:, [21, 17]] + quat_rotate(q[:, [21, 17]], np.array([-0.05, 0.0, -0.08]))

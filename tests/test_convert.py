@@ -12,10 +12,10 @@ import pytest
 from core.conventions import SMPL_JOINTS
 from core.errors import InputError, UsageError
 from core.rotations import quat_to_matrix
-from fusion.motion import Motion, load_motion, save_motion
-from fusion.skeleton import forward_kinematics, skeleton_from_height
+from body.motion import Motion, load_motion, save_motion
+from body.skeleton import forward_kinematics, skeleton_from_height
 from ingest.bvh import read_bvh
-from ingest.convert import convert_file
+from jobs.convert import convert_file
 from ingest.csv_export import csv_header
 
 
@@ -36,7 +36,7 @@ def motion_npz(tmp_path):
 
 def test_mvnx_to_motion_npz_joints_are_the_mvnx_joint_points_within_1cm(real_data, tmp_path):
     from core.conventions import MVN_SEGMENTS
-    from fusion.skeleton import MVN_TO_SMPL
+    from body.skeleton import MVN_TO_SMPL
     from ingest.mvnx import load_mvnx
 
     src = real_data / "xsens_upperbody_take.mvnx"
@@ -145,7 +145,7 @@ NOT_HANDS = [j for j in range(24) if j not in HANDS]
 
 
 def test_motion_to_the_mvn_rig_has_mvns_hierarchy_and_channels_and_reads_back_to_its_joints(motion_npz, tmp_path):
-    from fusion.mvn_rig import MVN_BVH_RIG
+    from body.mvn import MVN_BVH_RIG
 
     assert convert_file(motion_npz, tmp_path / "mvn.bvh", rig="mvn") == {"rig": "mvn", "joints": 23, "frames": 25}
     bvh = read_bvh(tmp_path / "mvn.bvh")
@@ -225,7 +225,7 @@ def record_streams(path: Path, devices) -> Path:
     from core.samples import Sample
     from devices.decoding import decode_capture
     from devices.registry import KINDS
-    from devices.streams import stream_path
+    from sim.streams import stream_path
     from ingest.session import SessionWriter
     from ingest.session_format import device_message_json
     from tests.conftest import STREAMS
@@ -248,9 +248,9 @@ def record_streams(path: Path, devices) -> Path:
 
 def test_session_mvn_stream_becomes_a_motion_on_the_streams_own_skeleton(tmp_path):
     from core.rotations import matrix_to_quat, quat_angle_between, quat_multiply
-    from devices.simulate import generate_motion
+    from sim.segment_motion import generate_motion
     from devices.mvn import JOINT_OF_SEGMENT
-    from fusion.skeleton import MVN_TO_SMPL, REST_TO_WORLD, Skeleton
+    from body.skeleton import MVN_TO_SMPL, REST_TO_WORLD, Skeleton
 
     SEGMENT_OF_JOINT = {joint: segment for segment, joint in JOINT_OF_SEGMENT.items()}
     session = record_streams(tmp_path / "s.mcap", [("xsens-mvn", None), ("xbus", "Pelvis")])

@@ -8,7 +8,7 @@ from core.samples import LinkEvent
 from devices.captures import CaptureRecord
 from devices.driver import DeviceDriver
 from devices.replay import replay_hid
-from devices.simulate import generate_motion
+from sim.segment_motion import generate_motion
 from tests.test_e2e_serial import assert_same_samples, samples_of, step_until
 
 SUBCOMMAND_REPLY = 0x21  # protocols.md: replies to subcommands arrive as input report 0x21

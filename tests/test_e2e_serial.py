@@ -13,7 +13,7 @@ from core.samples import LinkEvent, Sample
 from devices.driver import DeviceDriver
 from devices.registry import get_kind
 from devices.replay import open_pty_replay, pace_stream, replay_pty
-from devices.simulate import generate_motion
+from sim.segment_motion import generate_motion
 from devices.transports import open_transport
 
 SERIAL_KINDS = {"xbus": 400.0, "witmotion": 100.0, "bno08x-rvc": 100.0}  # kind -> native rate (Hz)

@@ -13,7 +13,7 @@ from devices.captures import CaptureRecord, format_pcap, parse_capture
 from devices.driver import DeviceDriver
 from devices.registry import get_kind
 from devices.replay import replay_udp
-from devices.simulate import generate_motion
+from sim.segment_motion import generate_motion
 from tests.test_e2e_serial import assert_same_samples, samples_of, step_until
 
 

@@ -9,11 +9,11 @@ import pytest
 from core.errors import InputError
 from core.rotations import matrix_to_quat, quat_multiply, quat_from_axis_angle, quat_to_axis_angle
 from fusion.align import yaw_matrix
-from fusion.contacts import contact_points
+from body.contacts import contact_points
 from fusion.fuse import FuseOptions, fuse
-from fusion.motion import Motion, load_motion, save_motion
-from fusion.skeleton import REST_TO_WORLD, forward_kinematics, skeleton_from_height
-from ingest.smpl_fits import KinectFits
+from body.motion import Motion, load_motion, save_motion
+from body.skeleton import REST_TO_WORLD, forward_kinematics, skeleton_from_height
+from body.fits import KinectFits
 from tests.conftest import ROOT
 
 SKELETON = skeleton_from_height(1.75)
@@ -179,7 +179,7 @@ def test_fuse_job_with_a_missing_fits_file_exits_2_and_writes_nothing(tmp_path):
 
 
 def test_the_demo_capture_fuses_closer_to_its_truth_than_either_input(tmp_path):
-    from ingest.demo import fuse_demo
+    from jobs.demo import fuse_demo
 
     result = fuse_demo(tmp_path)
     error = result["mean_joint_error_cm_vs_truth"]
@@ -203,7 +203,7 @@ def test_a_kinect_frame_holding_nan_counts_as_invalid_and_is_bridged():
 
 
 def test_fuse_job_takes_a_recorded_session_as_its_inertial_input(tmp_path):
-    from ingest.convert import motion_from_session
+    from ingest.motion_files import motion_from_session
     from tests.test_convert import record_streams
 
     session = record_streams(tmp_path / "s.mcap", [("xsens-mvn", None)])
@@ -224,8 +224,8 @@ def test_fuse_job_takes_a_recorded_session_as_its_inertial_input(tmp_path):
 
 
 def test_inputs_at_other_rates_fuse_at_the_inertial_rate_and_beat_both_inputs():
-    from fusion.capture_sim import InertialDefects, KinectDefects, imu_in_scene, interpolate_motion, simulate_capture
-    from fusion.capture_sim import sitting_motion
+    from sim.capture import InertialDefects, KinectDefects, imu_in_scene, interpolate_motion, simulate_capture
+    from sim.capture import sitting_motion
     from fusion import metrics
 
     capture = simulate_capture(sitting_motion(30.0, 120.0, seed=3), InertialDefects(rate_hz=120.0),

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from core.samples import Sample
 from devices.registry import KINDS
-from devices.simulate import generate_motion
+from sim.segment_motion import generate_motion
 
 FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 NAN_INF = [struct.pack(fmt, v) for fmt in (">f", "<f", ">d", "<d") for v in (math.nan, math.inf, -math.inf)]

@@ -13,7 +13,7 @@ from core.conventions import DEG, STANDARD_GRAVITY
 from core.rotations import quat_conjugate, quat_multiply, quat_rotate, quat_angle_between, quat_valid
 from core.samples import DeviceMessage, Sample
 from devices import joycon
-from devices.simulate import generate_motion
+from sim.segment_motion import generate_motion
 
 G = STANDARD_GRAVITY
 

@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from core.conventions import FOOT_CONTACTS
 from core.errors import InputError, UsageError
-from fusion.contacts import CONTACT_JOINTS
+from body.contacts import CONTACT_JOINTS
 from fusion.metrics import (
     contact_runs, deviation, foot_skating_cm, foot_slide_speed_cm_s, jitter_ratio, joint_angle_error_deg,
     mean_jerk, mpjpe_cm,

@@ -6,9 +6,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from core.errors import InputError, UsageError
-from fusion import motion as motion_module
-from fusion.motion import Motion, load_motion, save_motion, smpl_to_smplh, smplh_to_smpl
-from fusion.skeleton import forward_kinematics, skeleton_from_height
+from body import motion as motion_module
+from body.motion import Motion, load_motion, save_motion, smpl_to_smplh, smplh_to_smpl
+from body.skeleton import forward_kinematics, skeleton_from_height
 
 
 def _motion(t=30, fps=60.0, dim=72, seed=0):

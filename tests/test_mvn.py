@@ -15,7 +15,8 @@ from core.errors import UsageError
 from core.rotations import quat_canonical, quat_multiply, quat_rotate
 from core.samples import DeviceMessage, Sample
 from devices import mvn
-from devices.simulate import MVN_PARENTS, generate_motion
+from core.conventions import MVN_PARENTS
+from sim.segment_motion import generate_motion
 
 FUZZ = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 S45 = math.sqrt(0.5)

@@ -1,7 +1,7 @@
-"""MVN's joint angles and MVN-rig BVH export reproduced from MVNX (fusion/mvn_rig.py).
+"""MVN's joint angles and MVN-rig BVH export reproduced from MVNX (body/mvn.py).
 
 Real-data tests compare with the MVNX jointAngle fields and MVN's own BVH export of the same take
-(../shared/data/real); the synthetic tests build a take from devices.simulate's ground truth.
+(../shared/data/real); the synthetic tests build a take from sim.segment_motion's ground truth.
 """
 from __future__ import annotations
 
@@ -18,8 +18,10 @@ from core.rotations import (
     quat_from_axis_angle,
     quat_multiply,
 )
-from devices.simulate import MVN_OFFSETS_M, MVN_PARENTS, generate_motion
-from fusion.mvn_rig import MVN_BVH_RIG, joint_angles, mvnx_to_bvh
+from core.conventions import MVN_PARENTS
+from sim.segment_motion import MVN_OFFSETS_M, generate_motion
+from body.mvn import MVN_BVH_RIG
+from ingest.mvnx_motion import joint_angles, mvnx_to_bvh
 from ingest.bvh import format_bvh, parse_bvh, read_bvh
 from ingest.mvnx import (
     MvnxFile,

@@ -17,7 +17,7 @@ from core.samples import Sample
 from devices import mvn
 from devices.decoding import decode_capture
 from devices.registry import KINDS
-from devices.simulate import (
+from sim.segment_motion import (
     MVN_OFFSETS_M,
     MVN_PARENTS,
     STANDING_PELVIS_HEIGHT_M,
@@ -110,7 +110,7 @@ def test_subject_has_the_measured_60_hz_rate_mvn_segment_labels_and_ids_and_the_
     _, report, take = shipped_export
     subject = take.file.subject
     assert take.file.version == "4" and subject.segment_count == 23
-    assert subject.frame_rate == 60.0 == report["frame_rate"]  # the shipped stream is 60 Hz (devices/streams.py)
+    assert subject.frame_rate == 60.0 == report["frame_rate"]  # the shipped stream is 60 Hz (sim/streams.py)
     assert subject.segment_labels == MVN_SEGMENTS
     assert [s.id for s in subject.segments] == list(range(1, 24))
     assert subject.label == "Actor 1"  # the type-12 meta data "name" tag: the session names no subject

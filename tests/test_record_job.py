@@ -22,10 +22,10 @@ from devices.captures import read_capture
 from devices.decoding import decode_capture
 from devices.registry import KINDS
 from devices.replay import open_pty_replay, replay_udp
-from devices.simulate import generate_motion
-from devices.streams import stream_path
+from sim.segment_motion import generate_motion
+from sim.streams import stream_path
 from devices.transports import free_udp_port
-from ingest.record_job import record_session
+from jobs.record import record_session
 from ingest.session import open_session, summarize
 from ingest.session_replay import replay_session
 from tests.conftest import ROOT, STREAMS
@@ -175,7 +175,7 @@ def test_a_recorded_session_replays_into_a_new_recording_with_its_timing(tmp_pat
 
 
 def test_the_demo_records_every_shipped_device_through_its_transport(tmp_path):
-    from ingest.demo import record_demo
+    from jobs.demo import record_demo
 
     report = record_demo(STREAMS, tmp_path / "demo.mcap")
     assert set(report["devices"]) == set(KINDS)

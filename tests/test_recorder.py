@@ -15,7 +15,7 @@ from core.samples import Sample
 from devices import mvn
 from devices.transports import free_udp_port
 from devices.driver import DeviceDriver
-from devices.simulate import generate_motion
+from sim.segment_motion import generate_motion
 from ingest.recorder import (
     BoundedQueue,
     DeviceSpec,

@@ -9,23 +9,24 @@ import pytest
 from core.conventions import SMPL_JOINTS
 from core.errors import InputError, UsageError
 from core.rotations import matrix_to_quat, quat_angle_between
-from fusion.motion import Motion
-from fusion.retarget import (
+from body.motion import Motion
+from body.retarget import (
     CMU_BVH_MAP,
-    load_joint_map,
     motion_from_bvh,
-    motion_from_mvnx,
     motion_to_rig_bvh,
     motion_to_smpl_bvh,
     skeleton_from_motion,
 )
-from fusion.skeleton import (
+from body.skeleton import (
     MVN_TO_SMPL,
     forward_kinematics,
     pose_to_matrices,
     skeleton_from_height,
 )
-from ingest.bvh import Bvh, BvhJoint, format_bvh, parse_bvh, read_bvh
+from body.rig import Bvh, BvhJoint
+from ingest.motion_files import load_joint_map
+from ingest.mvnx_motion import motion_from_mvnx
+from ingest.bvh import format_bvh, parse_bvh, read_bvh
 from tests.conftest import mvnx_joint_point
 
 J = {n: i for i, n in enumerate(SMPL_JOINTS)}
@@ -82,7 +83,7 @@ def test_motion_to_smpl_rig_bvh_text_and_back_is_lossless_to_1e4_rad(up, unit, o
 
 def test_upright_smpl_rest_pose_is_the_bvh_rest_pose_all_channels_zero_in_both_up_axes():
     from core.rotations import quat_to_axis_angle
-    from fusion.skeleton import REST_TO_WORLD
+    from body.skeleton import REST_TO_WORLD
 
     sk = skeleton_from_height(1.7)
     poses = np.zeros((1, 72))
@@ -151,7 +152,7 @@ def test_rest_alignment_turns_a_different_skeleton_onto_the_rigs_bone_directions
 def test_xsens_bvh_gives_the_joints_of_the_same_takes_mvnx_within_1cm(real_data, take):
     from_bvh = motion_from_bvh(read_bvh(real_data / "xsens_upperbody_take.bvh"))
     from_mvnx = motion_from_mvnx(take)
-    # BVH frame k is MVNX frame k from k = 1 (frame 0 is MVN's rest pose: fusion/mvn_rig.py), and the
+    # BVH frame k is MVNX frame k from k = 1 (frame 0 is MVN's rest pose: body/mvn.py), and the
     # hips differ in height (README), so positions are compared relative to the pelvis. 1 cm holds
     # the spine: the BVH map drives spine1 by Chest (L5) alone, the MVNX mapping by the mean of L5
     # and L3 (measured 1.7 mm). SMPL's hands (the palm) have no MVN BVH joint and are left out.
@@ -196,5 +197,5 @@ def test_user_map_file_renames_joints(tmp_path):
                   bvh.frame_time_s, bvh.motion)
     path = tmp_path / "map.json"
     path.write_text(json.dumps({**{k: v for k, v in CMU_BVH_MAP.items() if k != "hip"}, "Root": "pelvis"}))
-    a, b = motion_from_bvh(bvh), motion_from_bvh(renamed, path)
+    a, b = motion_from_bvh(bvh), motion_from_bvh(renamed, load_joint_map(path))  # the file read by ingest
     np.testing.assert_allclose(a.joints, b.joints, atol=1e-12)

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from core.conventions import MVN_SEGMENTS, SMPL_JOINTS, SMPL_PARENTS
 from core.errors import InputError, UsageError
-from fusion.skeleton import (
+from body.skeleton import (
     JOINT_INDEX,
     MVN_TO_SMPL,
     REST_TO_WORLD,
@@ -22,10 +22,10 @@ from fusion.skeleton import (
     forward_kinematics_torch,
     local_from_global,
     skeleton_from_height,
-    skeleton_from_mvnx,
     smpl_rotations_from_mvn,
 )
-from fusion.smpl_model import restricted_load, skeleton_from_smpl
+from body.smpl_model import restricted_load, skeleton_from_smpl
+from ingest.mvnx_motion import skeleton_from_mvnx
 from tests.conftest import mvnx_joint_point
 
 J = JOINT_INDEX
@@ -116,7 +116,7 @@ def _naive_fk(offsets, local, trans):
 
 
 def test_blocked_fk_matches_the_frame_by_frame_recursion_across_block_edges(monkeypatch):
-    import fusion.skeleton as skeleton_module
+    import body.skeleton as skeleton_module
 
     monkeypatch.setattr(skeleton_module, "FK_BLOCK_FRAMES", 16)
     monkeypatch.setattr(skeleton_module, "RODRIGUES_BLOCK_FRAMES", 5)

@@ -14,7 +14,7 @@ from core.conventions import STANDARD_GRAVITY
 from core.rotations import quat_angle_between, quat_valid
 from core.samples import DeviceMessage, Sample
 from devices import slimevr as sv
-from devices.simulate import generate_motion
+from sim.segment_motion import generate_motion
 
 S45, C45 = math.sin(math.pi / 4), math.cos(math.pi / 4)  # 90 deg about z: (x,y,z,w) = (0,0,s,c)
 

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from core.errors import InputError, UsageError
-from fusion.skeleton import JOINT_INDEX, skeleton_from_height
-from ingest.smpl_fits import KinectFits, frame_time, load_fits
+from body.skeleton import JOINT_INDEX, skeleton_from_height
+from body.fits import KinectFits
+from ingest.smpl_fits import frame_time, load_fits
 
 
 def write_fit(seq: Path, name: str, pose, trans, betas, fit: str = "fit02", extra=None) -> Path:

@@ -1,8 +1,8 @@
-"""Component-major rotation kernels (fusion.so3) against scipy's Rotation."""
+"""Component-major rotation kernels (body.so3) against scipy's Rotation."""
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from fusion import so3
+from body import so3
 
 
 def random_rotvecs(n: int, seed: int = 0, max_angle: float = np.pi) -> np.ndarray:

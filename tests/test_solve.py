@@ -5,8 +5,8 @@ import pytest
 
 from core.errors import UsageError
 from fusion import solve as S
-from fusion.contacts import contact_points
-from fusion.skeleton import REST_TO_WORLD, forward_kinematics, pose_to_matrices, skeleton_from_height
+from body.contacts import contact_points
+from body.skeleton import REST_TO_WORLD, forward_kinematics, pose_to_matrices, skeleton_from_height
 from core.rotations import matrix_to_quat, quat_to_axis_angle
 
 SKELETON = skeleton_from_height(1.75)

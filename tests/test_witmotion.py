@@ -1,5 +1,5 @@
 """WitMotion codec: hand-built packets from the datasheet layouts, cycle grouping, damage, commands,
-and the simulated board against devices.simulate ground truth."""
+and the simulated board against sim.segment_motion ground truth."""
 from __future__ import annotations
 
 import json
@@ -17,7 +17,7 @@ from core.errors import UsageError
 from core.rotations import quat_angle_between, quat_rotate
 from core.samples import DeviceMessage, Sample
 from devices import witmotion as wit
-from devices.simulate import generate_motion
+from sim.segment_motion import generate_motion
 
 HYPOTHESIS = settings(max_examples=200, deadline=None)
 

@@ -2,7 +2,7 @@
 
 Expectations come from the protocol document (hand-built bytes, the FA FF 30 00 D1 example), from MT
 Manager's own decoding of a real MTi-300 recording, from rotations worked out by hand, and from the
-ground-truth motion of devices.simulate.
+ground-truth motion of sim.segment_motion.
 """
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation
 from core.errors import UsageError
 from core.samples import DeviceMessage, Sample
 from devices import xbus
-from devices.simulate import generate_motion
+from sim.segment_motion import generate_motion
 
 S2 = math.sqrt(0.5)
 

@@ -20,7 +20,7 @@ import numpy as np
 from core.files import load_npz
 from core.conventions import SMPL_PARENTS
 from core.errors import InputError, UsageError
-from fusion.skeleton import JOINT_INDEX, Skeleton, offsets_from_joints
+from body.skeleton import JOINT_INDEX, Skeleton, offsets_from_joints
 
 # (module, name) pairs a model pickle may load. numpy moved its core to numpy._core in 2.0; pickles
 # written by numpy 1.x name numpy.core, so both spellings are listed.

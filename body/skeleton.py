@@ -464,47 +464,20 @@ MVN_END_SITES = {
 MVN_TO_BODY = REST_TO_WORLD.T  # MVN segment frame (x fwd, y left, z up) -> SMPL body frame
 
 
-def mvn_identity_points(subject) -> dict[str, np.ndarray]:
-    """Every "Segment/point" of an MVNX subject at the identity pose (all segment frames = world),
-    in MVN's frame (x forward, y left, z up), metres, the Pelvis origin at zero.
+def skeleton_from_mvn_points(points: Mapping[str, np.ndarray], where: str = "MVN subject") -> Skeleton:
+    """The exact Xsens skeleton of an MVN subject, as SMPL offsets, from its segment points.
 
-    Segment origins follow the joint list: child origin = parent origin + parent point - child point.
+    points: {"Segment/point": (3,) m} at MVN's identity pose (every segment frame = world; MVN's
+    frame, x forward, y left, z up). The SMPL joints sit on the MVN joint points of MVN_TO_SMPL;
+    offsets[0] = 0, so ``trans`` is the MVN Pelvis segment position. A subject without the palm
+    points (one from a live stream, whose scale packets carry only the joint points) gets its SMPL
+    hand joints from Winter's proportions instead: HAND_JOINT_FRACTION of a hand length (WINTER hand
+    / forearm times the subject's own forearm) beyond the wrist, along the forearm.
     """
-    segments = {s.label: s for s in subject.segments}
-    where = getattr(subject, "label", "") or "MVNX subject"
-    if "Pelvis" not in segments:
-        raise InputError(f"{where}: no Pelvis segment, so no MVN skeleton")
-    origin = {"Pelvis": np.zeros(3)}
-    pending = list(subject.joints)
-    while pending:
-        progress = False
-        for joint in list(pending):
-            (seg1, pt1), (seg2, pt2) = (c.split("/", 1) for c in (joint.connector1, joint.connector2))
-            if seg1 in origin and seg2 in segments and seg1 in segments:
-                origin[seg2] = origin[seg1] + segments[seg1].point(pt1).position - segments[seg2].point(pt2).position
-                pending.remove(joint)
-                progress = True
-        if not progress:
-            break
-    return {f"{label}/{p.label}": origin[label] + p.position
-            for label, seg in segments.items() if label in origin for p in seg.points}
-
-
-def skeleton_from_mvnx(take) -> Skeleton:
-    """The exact Xsens skeleton of an MVNX subject (an MvnxTake or MvnxFile), as SMPL offsets.
-
-    The SMPL joints sit on the MVN joint points of MVN_TO_SMPL at MVN's identity pose; offsets[0] = 0,
-    so ``trans`` is the MVN Pelvis segment position. A subject without the palm points (an MVNX
-    written from a live stream, whose scale packets carry only the joint points) gets its SMPL hand
-    joints from Winter's proportions instead: HAND_JOINT_FRACTION of a hand length (WINTER hand /
-    forearm times the subject's own forearm) beyond the wrist, along the forearm.
-    """
-    file = getattr(take, "file", take)
-    points = mvn_identity_points(file.subject)
     missing = sorted({p for _, p in MVN_TO_SMPL.values()} - points.keys())
     palms = {MVN_TO_SMPL[f"{side}_hand"][1] for side in ("left", "right")}
     if set(missing) - palms:
-        raise InputError(f"{file.path}: the MVNX subject lacks the segment points {', '.join(missing)}")
+        raise InputError(f"{where}: the MVNX subject lacks the segment points {', '.join(missing)}")
     joints = np.array([MVN_TO_BODY @ points[MVN_TO_SMPL[name][1]] if MVN_TO_SMPL[name][1] in points else np.zeros(3)
                        for name in SMPL_JOINTS])
     for side in ("left", "right"):
@@ -516,7 +489,7 @@ def skeleton_from_mvnx(take) -> Skeleton:
     sites = {name: (JOINT_INDEX[joint], MVN_TO_BODY @ points[point] - joints[JOINT_INDEX[joint]])
              for name, (joint, point) in MVN_END_SITES.items() if point in points}
     note = " (hands from proportions)" if missing else ""
-    return Skeleton(offsets_from_joints(joints), sites, source=f"mvnx:{file.path}{note}")
+    return Skeleton(offsets_from_joints(joints), sites, source=f"mvnx:{where}{note}")
 
 
 def smpl_rotations_from_mvn(orientation: np.ndarray) -> np.ndarray:

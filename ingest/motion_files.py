@@ -1,46 +1,40 @@
-"""``convert IN OUT``: every file conversion the tool does, chosen by the input's kind and OUT's extension.
-
-| IN                         | OUT                   | how                                                      |
-|----------------------------|-----------------------|----------------------------------------------------------|
-| SESSION.mcap               | .npz                  | the session's samples (ingest.export); ``as_="motion"``: a Motion npz |
-| SESSION.mcap               | .mvnx                 | the session's Xsens MVN stream (ingest.mvnx_writer)      |
-| SESSION.mcap               | .bvh, .csv            | a Motion of the session (below)                          |
-| .mvnx                      | .bvh (--rig mvn, default) | MVN's own BVH export (fusion.mvn_rig)                |
-| MT Manager .txt / .csv     | .csv                  | the sensor's samples: time, quaternion, acc, gyr, mag (ingest.mtmanager) |
-| .mvnx, .bvh, Motion .npz, AMASS .npz, SMPL fits (folder or .npz) | .npz, .bvh (--rig smpl, mvn or FILE.bvh), .csv | through a Motion on the SMPL skeleton |
-
-An .npz input is told apart by its keys: ``motion_format`` (or every Motion key) is a Motion npz;
-``poses`` or ``root_orient`` + ``pose_body`` with ``mocap_framerate``/``mocap_frame_rate`` is AMASS
-(ingest.amass); ``poses`` with ``time`` or ``frame_times`` is a flat SMPL fit sequence
-(ingest.smpl_fits). A folder is a BEHAVE/COUCH fit sequence.
+"""Motion files by kind: what an input is, a Motion from any body file or session, a Motion written
+as .npz, .bvh (any rig) or .csv, joint-map files and --skeleton specs.
 
 A Motion is made from an MVNX take (skeleton: its segment points by default), a BVH (joint-name
 map: a preset by the file's joint names, or ``joint_map``), a Motion npz, an AMASS npz or SMPL fits
 (default skeleton: a 1.75 m body; ``smpl:PATH`` uses the model with the file's betas, the subject's
 own), or a session:
 - with a stored calibration (``cli.py calibrate``): its loose trackers
-  (fusion.calibration.motion_from_session_trackers: orientations on a common grid of ``fps`` or the
+  (ingest.session_motion.motion_from_session_trackers: orientations on a common grid of ``fps`` or the
   slowest tracker's rate, untracked joints filled, the root at a fixed standing height, no contacts);
   default skeleton: the session subject's height (``--body height=H`` when recorded), else 1.75 m;
-- else (or with ``device_id`` naming one) its xsens-mvn stream (fusion.retarget.
+- else (or with ``device_id`` naming one) its xsens-mvn stream (ingest.session_motion.
   motion_from_session_mvn: MVN's segments retargeted as from MVNX; skeleton: the stream's
   segment points when its scale packets give them all, else as for trackers).
 
+An .npz input is told apart by its keys: ``motion_format`` (or every Motion key) is a Motion npz;
+``poses`` or ``root_orient`` + ``pose_body`` with ``mocap_framerate``/``mocap_frame_rate`` is AMASS
+(ingest.amass); ``poses`` with ``time`` or ``frame_times`` is a flat SMPL fit sequence
+(ingest.smpl_fits). A folder is a BEHAVE/COUCH fit sequence.
+
 --skeleton picks the SMPL skeleton: ``height:1.75`` (Winter's proportions), ``mvnx`` (the MVNX
-subject's or the MVN stream's; MVNX and session input only), ``smpl:PATH`` (a model file). --fps
-resamples the Motion (slerp). Impossible pairs and options raise UsageError; bad files InputError
-naming the file. Every writer writes a temporary file and renames it, so a failed conversion leaves
-no half-written OUT.
+subject's or the MVN stream's; MVNX and session input only), ``smpl:PATH`` (a model file).
+Impossible pairs and options raise UsageError; bad files InputError naming the file. Every writer
+writes a temporary file and renames it. The convert job (jobs/convert.py) chooses among these by
+the input's kind and the output's extension.
 """
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 from core.errors import InputError, UsageError
-from fusion.motion import REQUIRED_KEYS as MOTION_KEYS
-from fusion.motion import Motion, load_motion, save_motion
+from body.motion import REQUIRED_KEYS as MOTION_KEYS
+from body.motion import Motion, load_motion, save_motion
+from body.retarget import PRESET_MAPS, resolve_joint_map
 
 MOTION_OUTPUTS = (".npz", ".bvh", ".csv")
 MTMANAGER_SUFFIXES = (".txt", ".csv")
@@ -59,14 +53,14 @@ class SkeletonSpec:
 
     def build(self, betas=None):
         """The Skeleton (None for "mvnx": the source makes its own); betas shape an SMPL model."""
-        from fusion.skeleton import skeleton_from_height
+        from body.skeleton import skeleton_from_height
 
         if self.kind == "height":
             return skeleton_from_height(float(self.value))
         if self.kind == "smpl":
             import numpy as np
 
-            from fusion.smpl_model import skeleton_from_smpl
+            from body.smpl_model import skeleton_from_smpl
 
             # trailing zero betas shape nothing: an AMASS file's 16 fit a 10-component model when 11-16 are 0
             shape = None if betas is None else np.trim_zeros(np.asarray(betas, dtype=np.float64).reshape(-1), "b")
@@ -129,7 +123,7 @@ def input_kind(source: Path) -> str:
 
 def _default_body_skeleton(session=None):
     """The session subject's height (metadata "subject" height_m) when recorded, else DEFAULT_HEIGHT_M."""
-    from fusion.skeleton import skeleton_from_height
+    from body.skeleton import skeleton_from_height
 
     height = DEFAULT_HEIGHT_M
     if session is not None:
@@ -139,6 +133,24 @@ def _default_body_skeleton(session=None):
         except (TypeError, ValueError):
             raise InputError(f"{session.path}: subject height_m {text!r} is not a number") from None
     return skeleton_from_height(height)
+
+
+def load_joint_map(spec, bvh=None) -> dict[str, str]:
+    """A {bvh_name: smpl_name} map from a preset name ("smpl", "xsens", "cmu"), a JSON file of that
+    object, a mapping, or None (the preset that fits ``bvh``'s joint names): body.retarget.
+    resolve_joint_map after reading the file."""
+    if spec is None or isinstance(spec, Mapping) or str(spec) in PRESET_MAPS:
+        return resolve_joint_map(spec, bvh)
+    path = Path(spec)
+    try:
+        mapping = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise UsageError(f"{path}: no such joint map file (presets: {', '.join(PRESET_MAPS)})") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"{path}: not a JSON joint map ({exc})") from None
+    if not isinstance(mapping, dict):
+        raise InputError(f"{path}: a joint map is a JSON object of {{bvh_name: smpl_name}} strings")
+    return resolve_joint_map(mapping, bvh, where=str(path))
 
 
 def read_motion(source: Path, skeleton=None, joint_map=None) -> Motion:
@@ -152,15 +164,16 @@ def read_motion(source: Path, skeleton=None, joint_map=None) -> Motion:
     if spec is not None and spec.kind == "mvnx" and kind != "mvnx":
         raise UsageError("--skeleton mvnx needs an .mvnx input (the MVNX subject's segment points)")
     if kind == "mvnx":
-        from fusion.retarget import motion_from_mvnx
         from ingest.mvnx import load_mvnx
+        from ingest.mvnx_motion import motion_from_mvnx
 
         return motion_from_mvnx(load_mvnx(source), spec.build() if spec else skeleton)
     if kind == "bvh":
-        from fusion.retarget import motion_from_bvh
+        from body.retarget import motion_from_bvh
         from ingest.bvh import read_bvh
 
-        return motion_from_bvh(read_bvh(source), joint_map, spec.build() if spec else skeleton, where=str(source))
+        bvh = read_bvh(source)
+        return motion_from_bvh(bvh, load_joint_map(joint_map, bvh), spec.build() if spec else skeleton, where=str(source))
     if kind == "amass":
         from ingest.amass import load_amass
 
@@ -182,9 +195,8 @@ def read_motion(source: Path, skeleton=None, joint_map=None) -> Motion:
 def motion_from_session(source: Path, *, skeleton: SkeletonSpec | None = None, fps: float | None = None,
                         device_id: str | None = None, character: int | None = None) -> tuple[Motion, dict]:
     """A session as a Motion (module docstring); returns (Motion, summary)."""
-    from fusion.calibration import motion_from_session_trackers
-    from fusion.retarget import motion_from_session_mvn
     from ingest.session import open_session
+    from ingest.session_motion import motion_from_session_mvn, motion_from_session_trackers
 
     session = open_session(source)
     mvn = [d for d, e in session.devices.items() if e.kind == "xsens-mvn"]
@@ -227,7 +239,7 @@ def write_motion(motion: Motion, target: Path, *, rig: str | None, skeleton, eul
         from ingest.csv_export import write_motion_csv
 
         return {"frames": write_motion_csv(motion, target)}
-    from fusion import retarget
+    from body import retarget
     from ingest.bvh import read_bvh, write_bvh
 
     if rig in (None, "smpl"):
@@ -237,7 +249,8 @@ def write_motion(motion: Motion, target: Path, *, rig: str | None, skeleton, eul
         bvh = retarget.motion_to_mvn_bvh(motion, skeleton)
         name = "mvn"
     elif rig.lower().endswith(".bvh"):
-        bvh = retarget.motion_to_rig_bvh(motion, read_bvh(Path(rig)), joint_map, skeleton, where=rig)
+        rig_bvh = read_bvh(Path(rig))
+        bvh = retarget.motion_to_rig_bvh(motion, rig_bvh, load_joint_map(joint_map, rig_bvh), skeleton, where=rig)
         name = rig
     else:
         raise UsageError(f"--rig {rig!r}: use smpl, mvn or a FILE.bvh")
@@ -245,106 +258,5 @@ def write_motion(motion: Motion, target: Path, *, rig: str | None, skeleton, eul
     return {"rig": name, "joints": len(bvh.joints), "frames": bvh.frame_count}
 
 
-def _refuse(options: dict, why: str) -> None:
-    given = [name for name, value in options.items() if value not in (None, False)]
-    if given:
-        raise UsageError(f"{', '.join(given)} {'does' if len(given) == 1 else 'do'} not apply {why}")
-
-
-def convert_file(source: Path, target: Path, *, rig: str | None = None, skeleton: str | None = None,
-                 fps: float | None = None, device_id=None, character=None, frame_rate=None,
-                 euler_order: str = "ZXY", unit: str = "cm", up: str = "y", joint_map=None,
-                 as_: str | None = None) -> dict:
-    """Convert ``source`` into ``target`` (module docstring); returns a summary (for a session's
-    samples and MVNX as cli.py has always printed it). euler_order, unit ("cm", "m") and up ("y",
-    "z") shape an SMPL-rig BVH; joint_map (a preset name, a JSON file or a dict) reads a BVH input,
-    or maps the SMPL joints onto a --rig FILE.bvh. as_: "samples" (default) or "motion", what a
-    session becomes in an .npz."""
-    source, target = Path(source), Path(target)
-    out = target.suffix.lower()
-    if fps is not None and not fps > 0:
-        raise UsageError(f"--fps must be positive, not {fps}")
-    if as_ is not None and as_ not in SESSION_AS:
-        raise UsageError(f"--as must be one of {', '.join(SESSION_AS)}, not {as_!r}")
-    if out != ".mvnx" and frame_rate:
-        raise UsageError("--frame-rate applies to .mvnx output only")
-    kind = input_kind(source)
-    if kind != "session":
-        _refuse({"--device-id": device_id, "--character": character}, "to a file that is not a session "
-                "(they pick the session's xsens-mvn stream)")
-        _refuse({"--as": as_}, "to a file that is not a session")
-    if kind == "session":
-        return _convert_session(source, target, rig=rig, skeleton=skeleton, fps=fps, device_id=device_id,
-                                character=character, frame_rate=frame_rate, euler_order=euler_order, unit=unit,
-                                up=up, joint_map=joint_map, as_=as_)
-    if kind == "mtmanager":
-        if out != ".csv":
-            raise UsageError(f"an MT Manager export holds one sensor's samples, not a body: convert it to .csv, "
-                             f"not {target.suffix or target.name}")
-        _refuse({"--rig": rig, "--skeleton": skeleton, "--fps": fps, "--map": joint_map}, "to an MT Manager export")
-        from ingest.mtmanager import load_mtmanager, write_sensor_csv
-
-        return {"rows": write_sensor_csv(load_mtmanager(source), target)}
-    if kind == "mvnx" and out == ".bvh" and rig in (None, "mvn"):
-        if skeleton or fps:
-            raise UsageError("--rig mvn writes MVN's own export: --skeleton and --fps do not apply")
-        from fusion.mvn_rig import mvnx_to_bvh
-        from ingest.bvh import write_bvh
-        from ingest.mvnx import load_mvnx
-
-        bvh = mvnx_to_bvh(load_mvnx(source))
-        write_bvh(target, bvh)
-        return {"rig": "mvn", "joints": len(bvh.joints), "frames": int(bvh.motion.shape[0])}
-    if out not in MOTION_OUTPUTS:
-        raise UsageError(f"cannot convert {source.suffix or source.name} to {target.suffix or target.name}: "
-                         "supported are SESSION.mcap -> .npz, .mvnx, .bvh or .csv; .mvnx, .bvh, Motion, AMASS "
-                         "or fits .npz, or a fit folder -> Motion .npz, .bvh or .csv; MT Manager .txt -> .csv")
-    spec = skeleton_spec(skeleton)
-    bvh_out = out == ".bvh"
-    if spec is not None and kind == "motion" and not bvh_out:
-        raise UsageError("--skeleton applies where a Motion is made (from .mvnx, .bvh, AMASS, fits or a session) "
-                         "or written to .bvh")
-    if spec is not None and spec.kind == "mvnx" and kind != "mvnx":
-        raise UsageError("--skeleton mvnx needs an .mvnx input (the MVNX subject's segment points)")
-    motion = read_motion(source, spec if kind != "motion" else None, joint_map if kind == "bvh" else None)
-    if fps is not None:
-        motion = motion.resample(float(fps))
-    out_skeleton = spec.build() if (bvh_out and kind == "motion" and spec is not None) else None
-    return write_motion(motion, target, rig=rig, skeleton=out_skeleton, euler_order=euler_order, unit=unit,
-                        up=up, joint_map=joint_map if kind != "bvh" else None)
-
-
-def _convert_session(source: Path, target: Path, *, rig, skeleton, fps, device_id, character, frame_rate,
-                     euler_order, unit, up, joint_map, as_) -> dict:
-    out = target.suffix.lower()
-    from ingest.session import open_session
-
-    if out == ".mvnx" or (out == ".npz" and as_ != "motion"):
-        _refuse({"--rig": rig, "--skeleton": skeleton, "--fps": fps, "--map": joint_map},
-                "to a session's samples or its MVNX (they shape a Motion: `--as motion` for a Motion npz)")
-        if out == ".mvnx":
-            if as_ is not None:
-                raise UsageError("--as applies to a session converted to .npz")
-            from ingest.mvnx_writer import write_session_mvnx
-
-            return write_session_mvnx(open_session(source), target, device_id=device_id,
-                                      character=character, frame_rate=frame_rate)
-        if device_id is not None or character is not None:
-            raise UsageError("--device-id and --character pick an MVN stream for .mvnx or a Motion; a session's "
-                             "samples npz holds every device")
-        from ingest.export import write_session_npz
-
-        return {"samples": write_session_npz(open_session(source), target)}
-    if out not in MOTION_OUTPUTS:
-        raise UsageError(f"cannot convert a session to {target.suffix or target.name}: use .npz, .mvnx, .bvh or .csv")
-    if as_ == "samples":
-        raise UsageError(f"--as samples is an .npz of the session's samples; {out} holds a Motion")
-    motion, summary = motion_from_session(source, skeleton=skeleton_spec(skeleton), fps=fps,
-                                          device_id=device_id, character=character)
-    written = write_motion(motion, target, rig=rig, skeleton=None, euler_order=euler_order, unit=unit, up=up,
-                           joint_map=joint_map)
-    return {**summary, **written}
-
-
-__all__ = ["SkeletonSpec", "convert_file", "input_kind", "motion_from_session", "read_motion", "skeleton_spec",
+__all__ = ["SkeletonSpec", "input_kind", "load_joint_map", "motion_from_session", "read_motion", "skeleton_spec",
            "write_motion"]

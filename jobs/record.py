@@ -8,8 +8,10 @@ writer thread's wake-up, fit inside the promise even on a busy disk.
 """
 from __future__ import annotations
 
+import json
 import platform
 import signal
+import sys
 import threading
 import time
 from contextlib import contextmanager
@@ -17,10 +19,11 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Iterator, Mapping, Sequence
 
-from core.errors import SessionWriteError
+from core.errors import SessionWriteError, UsageError
 from core.version import tool_version
 from ingest.recorder import Recorder, parse_device_specs
 from ingest.session import SessionWriter, open_session, summarize
+from jobs.common import key_values
 
 
 
@@ -88,3 +91,19 @@ def record_session(spec_texts: Sequence[str], out: Path, *, duration_s: float | 
     if failure:
         report["failure"] = failure
     return report
+
+
+def run(args) -> int:
+    if args.duration is not None and args.duration <= 0:
+        raise UsageError("--duration must be positive")
+    body = {}
+    for key, value in key_values(args.body, "--body").items():
+        try:
+            body[key] = float(value)
+        except ValueError:
+            raise UsageError(f"--body {key} must be a number in metres, not {value!r}") from None
+    report = record_session(args.spec, args.out, duration_s=args.duration, subject=args.subject,
+                            meta=key_values(args.meta, "--meta"), body=body, chair=args.chair,
+                            on_status=lambda line: print(line, file=sys.stderr, flush=True))
+    print(json.dumps(report, indent=2))
+    return 1 if report.get("failure") else 0

@@ -1,12 +1,12 @@
 """Rotation kernels on component-major arrays: a batch of N 3x3 matrices is (..., 3, 3, N) and a batch of
 vectors (..., 3, N), so that every entry is one contiguous length-N vector (the layout of
-fusion.skeleton's FK kernel). Several times faster than scipy or numpy's matmul on millions of small
+body.skeleton's FK kernel). Several times faster than scipy or numpy's matmul on millions of small
 matrices; used by the smoother (fusion.solve) and by resampling (fusion.merge)."""
 from __future__ import annotations
 
 import numpy as np
 
-from fusion.skeleton import _rodrigues_cm
+from body.skeleton import _rodrigues_cm
 
 # Long sequences go through these kernels in pieces of this many frames: every temporary then stays
 # in cache, where a whole hour's (24, 3, 3, 216000) array would be ~400 MB of page faults.

@@ -1,28 +1,37 @@
 """``fuse --imu X --fits Y --out Z.npz --report R.json``: files in, the fused Motion, its report and plots out.
 
---imu: a session (.mcap), an MVNX take, a BVH or a Motion npz (ingest.convert.read_motion).
+--imu: a session (.mcap), an MVNX take, a BVH or a Motion npz (ingest.motion_files.read_motion).
 --fits: a BEHAVE/COUCH sequence folder or a flat npz (ingest.smpl_fits.load_fits).
 --chair: the chair mesh (.ply/.obj, metres, in its own frame), --chair-poses: its per-frame fitted poses
-(fusion.chair.load_chair_poses); a mesh without poses is taken to be in the scene frame already.
+(ingest.chairs.load_chair_poses); a mesh without poses is taken to be in the scene frame already.
 The report is JSON (no NaN: a value that could not be measured is null); the plots are PNGs beside it.
 """
 from __future__ import annotations
 
 import json
+from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
 
+from body.motion import save_motion, smplh_to_smpl
+from body.skeleton import pose_to_matrices
 from core.errors import UsageError
 from core.files import atomic_output
+from fusion.fuse import FuseOptions, fuse
+from fusion.sync import angular_speed
+from ingest.chairs import load_chair_mesh, load_chair_poses
+from ingest.motion_files import motion_from_session, read_motion
+from ingest.motion_files import skeleton_spec as parse_spec
 from ingest.session_format import jsonable
+from ingest.smpl_fits import load_fits
+from jobs.common import key_values
+from jobs.fuse_plots import write_plots
 
 
 def read_inertial(path: Path, skeleton_spec: str | None):
     """The inertial input as a Motion: a session's calibrated trackers or MVN stream, or any file that
     ``convert`` reads into a Motion (.mvnx, .bvh, Motion or AMASS .npz)."""
-    from ingest.convert import motion_from_session, read_motion, skeleton_spec as parse_spec
-
     if not path.exists():
         raise UsageError(f"--imu {path}: no such file")
     spec = parse_spec(skeleton_spec)
@@ -35,10 +44,6 @@ def run_fuse(imu_path: Path, fits_path: Path, out: Path, report_path: Path, *, c
              chair_poses: Path | None = None, online: bool = False, offset_s: float | None = None,
              skeleton: str | None = None, fps: float | None = None, lag_s: float = 0.1, plots: bool = True,
              progress: bool = True, yaw_only: bool = True, weights: dict | None = None) -> dict:
-    from fusion.fuse import fuse
-    from fusion.motion import save_motion
-    from ingest.smpl_fits import load_fits
-
     if out.suffix.lower() != ".npz":
         raise UsageError(f"--out {out}: the fused Motion is written as .npz")
     if report_path.suffix.lower() != ".json":
@@ -49,12 +54,8 @@ def run_fuse(imu_path: Path, fits_path: Path, out: Path, report_path: Path, *, c
     fits = load_fits(fits_path)
     poses = points = None
     if chair_poses is not None:
-        from fusion.chair import load_chair_poses
-
         poses = load_chair_poses(chair_poses)
     if chair is not None:
-        from fusion.chair import load_chair_mesh
-
         points = load_chair_mesh(chair)
     options = fuse_options(online=online, offset_s=offset_s, fps=fps, lag_s=lag_s, yaw_only=yaw_only,
                            weights=weights or {})
@@ -92,10 +93,6 @@ def run_fuse(imu_path: Path, fits_path: Path, out: Path, report_path: Path, *, c
 
 def fuse_options(*, weights: dict, **options):
     """FuseOptions with named weights put where they belong (smoothing or merge); unknown names refused."""
-    from dataclasses import fields, replace
-
-    from fusion.fuse import FuseOptions
-
     base = FuseOptions(**options)
     smoothing = {f.name for f in fields(base.weights)}
     merge = {f.name for f in fields(base.merge_weights)}
@@ -108,18 +105,26 @@ def fuse_options(*, weights: dict, **options):
 
 
 def write_report_plots(result, imu, fits, report_path: Path) -> list[str]:
-    from fusion.plots import write_plots
-    from fusion.skeleton import pose_to_matrices
-    from fusion.sync import angular_speed
-
     def summed(speed: np.ndarray) -> np.ndarray:
         return np.where(np.isnan(speed).all(axis=1), np.nan, np.nansum(speed, axis=1))
 
     imu_speed = summed(angular_speed(imu.time, pose_to_matrices(imu.smpl_poses), imu.valid)[:, 1:])
     body = fits.poses if fits.poses.shape[1] == 72 else None
     if body is None:
-        from fusion.motion import smplh_to_smpl
-
         body = smplh_to_smpl(fits.poses)
     kin_speed = summed(angular_speed(fits.time, pose_to_matrices(np.nan_to_num(body)), fits.valid)[:, 1:])
     return write_plots(result, report_path, imu.time, imu_speed, fits.time, kin_speed)
+
+
+def run(args) -> int:
+    weights = {}
+    for name, value in key_values(args.weight, "--weight").items():
+        try:
+            weights[name] = float(value)
+        except ValueError:
+            raise UsageError(f"--weight {name} takes a number, not {value!r}") from None
+    summary = run_fuse(args.imu, args.fits, args.out, args.report, chair=args.chair, chair_poses=args.chair_poses,
+                       online=args.online, offset_s=args.offset, skeleton=args.skeleton, fps=args.fps,
+                       lag_s=args.lag, plots=not args.no_plots, yaw_only=not args.full_rotation, weights=weights)
+    print(json.dumps(summary, indent=2))
+    return 0

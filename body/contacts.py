@@ -11,9 +11,7 @@ floor, each point's reference is a low percentile of its own heights over the ta
 few frames where a point dips under the floor (marker noise, foot penetration) and right for any
 take in which the foot is planted for more than that fraction of the frames.
 
-MVNX files carry the contacts MVN computed; ``contacts_from_mvnx`` uses them, except where they
-mean nothing: MVN's UpperBody configuration has no leg trackers and writes a constant 1 for all
-four contacts, which is "unknown", not "in contact".
+MVNX files carry the contacts MVN computed (ingest.mvnx_motion.contacts_from_mvnx reads them).
 
 Output order is core.conventions.FOOT_CONTACTS: (left_heel, left_toe, right_heel, right_toe).
 """
@@ -24,19 +22,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.conventions import FOOT_CONTACTS
-from core.errors import InputError, UsageError
-from fusion.skeleton import JOINT_INDEX, REST_TO_WORLD, Skeleton
+from core.errors import UsageError
+from body.skeleton import JOINT_INDEX, REST_TO_WORLD, Skeleton
 
 # SMPL joints standing in for the heel and toe of each foot, in FOOT_CONTACTS order.
 CONTACT_JOINTS = tuple(JOINT_INDEX[name] for name in ("left_ankle", "left_foot", "right_ankle", "right_foot"))
 # MVNX footContactDefinition labels (MVN 2019+, as the real take shows) -> FOOT_CONTACTS names.
-MVNX_CONTACT_LABELS = {
-    "LeftFoot_Heel": "left_heel", "LeftFoot_Toe": "left_toe",
-    "RightFoot_Heel": "right_heel", "RightFoot_Toe": "right_toe",
-}
-# MVN configurations without leg trackers: their footContacts are a placeholder constant.
-MVN_NO_LEG_CONFIGURATIONS = frozenset({"UpperBody", "UpperBodyNoHands", "UpperBodyHandsOnly"})
-
 
 @dataclass(frozen=True)
 class ContactSettings:
@@ -181,32 +172,9 @@ def planted_heights(skeleton: Skeleton) -> np.ndarray:
 
 def motion_contacts(motion, settings: ContactSettings = ContactSettings(), *, floor_height_m: float | None = None,
                     skeleton: Skeleton | None = None) -> ContactResult:
-    """Contacts of a fusion.motion.Motion from its SMPL joints; with a floor height, the skeleton
+    """Contacts of a body.motion.Motion from its SMPL joints; with a floor height, the skeleton
     (when given) supplies the joints' planted heights. Invalid frames are detected like the others
     (their joints are interpolated or held by whoever marked them)."""
     planted = planted_heights(skeleton) if skeleton is not None and floor_height_m is not None else None
     return detect_contacts(contact_points(motion.joints), motion.time, settings,
                            floor_height_m=floor_height_m, planted_height_m=planted)
-
-
-def contacts_from_mvnx(take) -> np.ndarray | None:
-    """(T, 4) bool contacts of an ingest.mvnx.MvnxTake in FOOT_CONTACTS order, or None where the take
-    has none that mean anything: no footContacts, or a configuration without leg trackers (UpperBody
-    writes a constant 1: unknown, not contact)."""
-    values = take.arrays.get("foot_contacts")
-    subject = take.file.subject
-    if values is None or subject.configuration in MVN_NO_LEG_CONFIGURATIONS:
-        return None
-    columns = {}
-    for label, index in subject.foot_contact_definition:
-        name = MVNX_CONTACT_LABELS.get(label)
-        if name is not None:
-            columns[name] = index
-    if set(columns) != set(FOOT_CONTACTS):
-        raise InputError(f"{take.file.path}: footContactDefinition {subject.foot_contact_definition} does not name "
-                         f"{', '.join(MVNX_CONTACT_LABELS)}")
-    values = np.asarray(values)
-    order = [columns[name] for name in FOOT_CONTACTS]
-    if values.ndim != 2 or values.shape[1] <= max(order):
-        raise InputError(f"{take.file.path}: footContacts has shape {values.shape}, fewer columns than defined")
-    return values[:, order] > 0.5

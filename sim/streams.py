@@ -5,6 +5,8 @@ lost, duplicated and reordered datagrams), in the file format that kind's transp
 raw serial bytes (.bin), a pcap of UDP datagrams (.pcap, Wireshark opens it), or a HID report
 dump (.hidlog). `make streams` rewrites data/streams; the tests check the shipped files still
 decode to what the generator makes.
+
+``python -m sim.streams OUT_DIR`` (``make streams``) rewrites them.
 """
 from __future__ import annotations
 
@@ -12,8 +14,9 @@ import random
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from devices.captures import write_hid_dump, write_pcap, write_serial
 from devices.registry import KINDS, DeviceKind
-from devices.simulate import generate_motion
+from sim.segment_motion import generate_motion
 
 DURATION_S = 4.0
 MOTION_RATE_HZ = 240.0
@@ -84,8 +87,6 @@ def corrupt_units(units: list[tuple[int, bytes]], transport: str, rng: random.Ra
 
 
 def write_stream(path: Path, spec: StreamSpec, units: list[tuple[int, bytes]]) -> None:
-    from devices.captures import write_hid_dump, write_pcap, write_serial
-
     kind = KINDS[spec.kind]
     codec = kind.codec()
     if kind.transport == "serial":
@@ -112,3 +113,9 @@ def write_shipped_streams(out_dir: str | Path) -> list[Path]:
             write_stream(path, spec, data)
             written.append(path)
     return written
+
+
+if __name__ == "__main__":
+    import sys
+
+    write_shipped_streams(sys.argv[1] if len(sys.argv) > 1 else "data/streams")

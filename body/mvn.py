@@ -1,4 +1,4 @@
-"""Xsens MVN's own exports reproduced from an MVNX take: joint angles and the MVN-rig BVH.
+"""Xsens MVN's conventions on arrays: its joint angles and its BVH rig (the MVNX side: ingest/mvnx_motion.py).
 
 Joint angles (MVNX ``jointAngle``, ZXY, and ``jointAngleXZY``, degrees)
 ------------------------------------------------------------------------
@@ -41,7 +41,7 @@ data in the project checks yet.
 
 MVN-rig BVH
 -----------
-``mvnx_to_bvh(take)`` writes MVN's BVH export of a take (the hierarchy in MVN_BVH_RIG: Hips, Chest
+``ingest.mvnx_motion.mvnx_to_bvh(take)`` writes MVN's BVH export of a take (the hierarchy in MVN_BVH_RIG: Hips, Chest
 .. Chest4, Neck, Head, collars, shoulders, elbows, wrists, hips, knees, ankles, toes; End Sites at
 the top of the head, the top of the hands and the toe tips):
 - offsets: the MVNX point of the parent segment where the child joint sits, in cm, with BVH axes
@@ -59,14 +59,14 @@ the top of the head, the top of the hands and the toe tips):
   has its pelvis near the origin, so only the rest frame stands at the T-pose height (86.4 cm in
   the real take).
 
-MVN rig from a Motion (``mvn_rig_from_skeleton``, used by fusion.retarget.motion_to_mvn_bvh)
+MVN rig from a Motion (``mvn_rig_from_skeleton``, used by body.retarget.motion_to_mvn_bvh)
 --------------------------------------------------------------------------------------------
 The same hierarchy, names, channels (root Xposition Yposition Zposition Yrotation Xrotation
 Zrotation, others Yrotation Xrotation Zrotation) and cm, with offsets from an SMPL skeleton:
 MVN's BVH axes (x left, y up, z forward at the identity pose) are SMPL's body axes, so every rig
 joint sits on its SMPL joint's rest position (MVN_RIG_SMPL: Hips = pelvis, Chest = spine1 (jL5S1),
 Chest3 = spine2, Chest4 = spine3, collars, shoulders, elbows, wrists, hips, knees, ankles, and
-Toe = foot (the ball of the foot), as fusion.retarget.XSENS_BVH_MAP reads them back). Chest2 (the
+Toe = foot (the ball of the foot), as body.retarget.XSENS_BVH_MAP reads them back). Chest2 (the
 L3 segment, jointed at jL4L3) has no SMPL joint: it sits halfway between spine1 and spine2, where
 MVN's jL4L3 lies between jL5S1 and jL1T12, and keeps a zero local rotation (spine1 carries L5 and
 L3 together, as MVN_TO_SMPL does the other way). End Sites: the skeleton's head_top, fingertips and
@@ -81,17 +81,14 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from core.conventions import CM, FRAME_TO_WORLD
-from core.errors import InputError
+from core.conventions import CM, FRAME_TO_WORLD, SMPL_JOINTS
 from core.rotations import (
-    quat_change_basis,
     quat_conjugate,
     quat_multiply,
     quat_normalize,
     quat_to_matrix,
 )
-from ingest.bvh import Bvh, BvhJoint
-from ingest.mvnx import MvnxFile, MvnxTake
+from body.rig import Bvh, BvhJoint
 
 # ---- joint angles ------------------------------------------------------------------------------
 # Rows: joint axes in Xsens segment axes. ISB joint coordinates: x forward, y up, z right.
@@ -125,21 +122,6 @@ def isb_orientations(orientation: np.ndarray, tpose: np.ndarray | None, tpose_is
     return quat_normalize(quat_multiply(orientation, correction))
 
 
-def joint_segments(file: MvnxFile) -> list[tuple[str, int, int]]:
-    """(joint label, parent segment index, child segment index) for each joint of the subject."""
-    labels = file.subject.segment_labels
-    out = []
-    for joint in file.subject.joints:
-        try:
-            parent = labels.index(joint.connector1.split("/")[0])
-            child = labels.index(joint.connector2.split("/")[0])
-        except ValueError:
-            raise InputError(f"{file.path}: joint {joint.label!r} connects unknown segments "
-                             f"{joint.connector1!r} and {joint.connector2!r}") from None
-        out.append((joint.label, parent, child))
-    return out
-
-
 def euler_from_matrices(sequence: str, matrices: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) -> intrinsic Euler angles (..., 3) in radians, ordered by axis (x, y, z)."""
     flat = Rotation.from_matrix(matrices.reshape(-1, 3, 3)).as_euler(sequence.upper())
@@ -148,18 +130,18 @@ def euler_from_matrices(sequence: str, matrices: np.ndarray) -> np.ndarray:
     return by_axis.reshape(matrices.shape[:-2] + (3,))
 
 
-def joint_angles(take: MvnxTake, *, sequence: str = "ZXY") -> np.ndarray:
-    """MVN's joint angles of a take, (T, J, 3) degrees about joint (x, y, z), joints in file order.
+def joint_angles_from_orientations(orientation: np.ndarray, joints: list[tuple[str, int, int]], *,
+                                   tpose: np.ndarray | None = None, tpose_isb: np.ndarray | None = None,
+                                   sequence: str = "ZXY") -> np.ndarray:
+    """MVN's joint angles, (T, J, 3) degrees about joint (x, y, z), from segment orientations (T, S, 4).
 
-    sequence "ZXY" reproduces MVNX ``jointAngle``, "XZY" ``jointAngleXZY``.
+    joints: (label, parent segment index, child segment index) per joint, in the output's order;
+    tpose, tpose_isb: (S, 4) the special frames' orientations (None: the segment frames are used as
+    they are). sequence "ZXY" reproduces MVNX ``jointAngle``, "XZY" ``jointAngleXZY``.
     """
     if sequence not in JOINT_ANGLE_SEQUENCES:
         raise ValueError(f"sequence must be one of {JOINT_ANGLE_SEQUENCES}, not {sequence!r}")
-    special = take.file.special_frames
-    tpose = special["tpose"].orientation if "tpose" in special else None
-    tpose_isb = special["tpose-isb"].orientation if "tpose-isb" in special else None
-    isb = quat_to_matrix(isb_orientations(take.orientation, tpose, tpose_isb))  # (T, S, 3, 3)
-    joints = joint_segments(take.file)
+    isb = quat_to_matrix(isb_orientations(orientation, tpose, tpose_isb))  # (T, S, 3, 3)
     parents = [p for _, p, _ in joints]
     children = [c for _, _, c in joints]
     # J = C Rp^T Rc C^T, the child's frame in the parent's, in joint axes
@@ -223,83 +205,6 @@ class MvnBvhPose:
     frame_time_s: float
 
 
-def _segment_lookup(file: MvnxFile):
-    segments = {s.label: s for s in file.subject.segments}
-
-    def point(segment: str, label: str) -> np.ndarray:
-        if segment not in segments:
-            raise InputError(f"{file.path}: the MVN rig needs segment {segment!r}, which the subject lacks")
-        try:
-            return segments[segment].point(label).position
-        except KeyError:
-            raise InputError(f"{file.path}: segment {segment!r} has no point {label!r}") from None
-
-    return point
-
-
-def rig_offsets(file: MvnxFile) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """Joint offsets (J, 3) and End Site offsets in BVH axes and cm, from the subject's segment points.
-
-    A joint's offset is the point of its parent segment named after the MVNX joint connecting the
-    two segments (e.g. Pelvis/jL5S1 for Chest); the root's offset is zero.
-    """
-    point = _segment_lookup(file)
-    by_child = {j.connector2.split("/")[0]: j for j in file.subject.joints}
-    by_name = {r.name: r for r in MVN_BVH_RIG}
-    offsets = np.zeros((len(MVN_BVH_RIG), 3))
-    ends: dict[str, np.ndarray] = {}
-    for i, rig in enumerate(MVN_BVH_RIG):
-        if rig.parent is not None:
-            joint = by_child.get(rig.segment)
-            if joint is None:
-                raise InputError(f"{file.path}: no joint connects segment {rig.segment!r} to its parent")
-            parent_segment, label = joint.connector1.split("/", 1)
-            if parent_segment != by_name[rig.parent].segment:
-                raise InputError(f"{file.path}: joint {joint.label!r} connects {parent_segment!r}, "
-                                 f"the MVN rig expects {by_name[rig.parent].segment!r}")
-            offsets[i] = BVH_FROM_MVNX @ point(parent_segment, label) * METRES_TO_BVH_UNITS
-        if rig.end_site is not None:
-            ends[rig.name] = BVH_FROM_MVNX @ point(rig.segment, rig.end_site) * METRES_TO_BVH_UNITS
-    return offsets, ends
-
-
-def mvn_bvh_pose(take: MvnxTake) -> MvnBvhPose:
-    """The MVN-rig pose of a take (module docstring): rest frame from tpose, then normal frames 1 .. T-1."""
-    file = take.file
-    labels = file.subject.segment_labels
-    missing = [r.segment for r in MVN_BVH_RIG if r.segment not in labels]
-    if missing:
-        raise InputError(f"{file.path}: the MVN rig needs segments {missing} that the subject lacks")
-    columns = [labels.index(r.segment) for r in MVN_BVH_RIG]
-    rest = file.special_frames.get("tpose") or file.special_frames.get("identity")
-    if rest is None or rest.orientation is None or rest.position is None:
-        raise InputError(f"{file.path}: no tpose (or identity) frame for the BVH rest pose")
-    orientation = np.concatenate([rest.orientation[None, columns], take.orientation[1:, columns]])
-    pelvis = labels.index(MVN_BVH_RIG[0].segment)
-    root = np.concatenate([rest.position[None, pelvis], take.position[1:, pelvis]])
-    global_q = quat_change_basis(quat_normalize(orientation), BVH_FROM_MVNX)  # A R A^T
-    index = {r.name: i for i, r in enumerate(MVN_BVH_RIG)}
-    parent_q = np.concatenate(
-        [np.broadcast_to([1.0, 0.0, 0.0, 0.0], global_q[:, :1].shape),
-         global_q[:, [index[r.parent] for r in MVN_BVH_RIG[1:]]]], axis=1)
-    local_q = quat_multiply(quat_conjugate(parent_q), global_q)
-    offsets, ends = rig_offsets(file)
-    rate = file.subject.frame_rate
-    frame_time = 1.0 / rate if np.isfinite(rate) and rate > 0 else MVN_BVH_FRAME_TIME_FALLBACK_S
-    return MvnBvhPose(MVN_BVH_RIG, offsets, ends, root @ BVH_FROM_MVNX.T * METRES_TO_BVH_UNITS,
-                      global_q, local_q, frame_time)
-
-
-def mvnx_to_bvh(take: MvnxTake) -> Bvh:
-    """MVN's own BVH export of a take: the MVN rig, channels root 6 / others 3 in Y X Z order, cm, Y up."""
-    pose = mvn_bvh_pose(take)
-    index = {r.name: i for i, r in enumerate(pose.joints)}
-    joints = [BvhJoint(r.name, -1 if r.parent is None else index[r.parent], pose.offsets_cm[i], (),
-                       pose.end_sites_cm.get(r.name)) for i, r in enumerate(pose.joints)]
-    return Bvh.from_local_rotations(joints, pose.frame_time_s, pose.root_position_cm, pose.local_quaternion,
-                                    MVN_BVH_EULER_ORDER, position_joints=(0,))
-
-
 # ---- the MVN rig on an SMPL skeleton ------------------------------------------------------------
 # MVN BVH joint -> the SMPL joint it sits on and is driven by (None: Chest2, between spine1 and spine2).
 MVN_RIG_SMPL: dict[str, str | None] = {
@@ -309,7 +214,7 @@ MVN_RIG_SMPL: dict[str, str | None] = {
         ("Collar", "collar"), ("Shoulder", "shoulder"), ("Elbow", "elbow"), ("Wrist", "wrist"),
         ("Hip", "hip"), ("Knee", "knee"), ("Ankle", "ankle"), ("Toe", "foot"))},
 }
-# MVN End Site -> the skeleton's end site at the same body point (fusion.skeleton.MVN_END_SITES)
+# MVN End Site -> the skeleton's end site at the same body point (body.skeleton.MVN_END_SITES)
 MVN_RIG_END_SITES = {"Head": "head_top", "RightWrist": "right_fingertip", "LeftWrist": "left_fingertip",
                      "RightToe": "right_toe", "LeftToe": "left_toe"}
 MVN_BVH_ROOT_CHANNELS = ("Xposition", "Yposition", "Zposition", "Yrotation", "Xrotation", "Zrotation")
@@ -317,9 +222,7 @@ MVN_BVH_JOINT_CHANNELS = ("Yrotation", "Xrotation", "Zrotation")
 
 
 def mvn_rig_from_skeleton(skeleton) -> Bvh:
-    """The MVN BVH rig (no frames) on an SMPL skeleton (fusion.skeleton.Skeleton), in cm (module docstring)."""
-    from core.conventions import SMPL_JOINTS
-
+    """The MVN BVH rig (no frames) on an SMPL skeleton (body.skeleton.Skeleton), in cm (module docstring)."""
     rest = skeleton.rest_joints()  # (24, 3) m, SMPL body frame = MVN BVH axes
     index = {name: i for i, name in enumerate(SMPL_JOINTS)}
 

@@ -4,11 +4,11 @@ per-tracker yaw reset, and untracked SMPL joints filled along the chain.
 Body segments
     A tracker is assigned to one of the 23 Xsens MVN segments (core.conventions.MVN_SEGMENTS). The
     session's device metadata may name it by the MVN segment ("RightForeArm") or by the SMPL joint
-    that segment drives ("right_elbow", fusion.skeleton.MVN_TO_SMPL); both resolve to the MVN
+    that segment drives ("right_elbow", body.skeleton.MVN_TO_SMPL); both resolve to the MVN
     segment (``segment_name``). SMPL joints driven by two segments take the first (spine1 -> L5).
-    Segment orientations use MVN's segment frames, as devices.simulate and MVNX do: at the identity
+    Segment orientations use MVN's segment frames, as sim.segment_motion and MVNX do: at the identity
     rotation a segment's axes are x forward, y left, z up, and all-identity is the T-pose facing world
-    +x. This is fusion/skeleton.py's rest convention seen from MVN: the SMPL global rotation of the
+    +x. This is body/skeleton.py's rest convention seen from MVN: the SMPL global rotation of the
     joint a segment drives is G = R_segment REST_TO_WORLD, so the T-pose (SMPL's rest) facing +x has
     G = REST_TO_WORLD for every joint.
 
@@ -44,7 +44,7 @@ Untracked joints (``fill_untracked``)
     joint below it keeps its parent's orientation (local rotation identity). An untracked pelvis
     takes the orientation of the nearest tracked joint (tree depth, then SMPL order).
 
-A session's trackers as a Motion (``motion_from_session_trackers``)
+Trackers as a Motion (``tracker_motion``; a session's: ingest.session_motion.motion_from_session_trackers)
     Every tracker of the session's stored calibration (the "calibration" metadata record) gives its
     first sensor's orientations with their session times. They are put on one uniform grid of
     session time (``rate_hz``; default the slowest tracker's measured rate, to whole Hz) over the
@@ -66,7 +66,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.conventions import MVN_SEGMENTS, NS_PER_S, SMPL_JOINTS, SMPL_PARENTS
+from core.conventions import MVN_PARENTS, MVN_SEGMENTS, SMPL_JOINTS, SMPL_PARENTS
 from core.errors import InputError, UsageError
 from core.rotations import (
     matrix_to_quat,
@@ -76,10 +76,12 @@ from core.rotations import (
     quat_multiply,
     quat_normalize,
     quat_to_axis_angle,
+    quat_to_matrix,
     quat_valid,
 )
-from devices.simulate import MVN_PARENTS
-from fusion.skeleton import MVN_TO_SMPL, REST_TO_WORLD
+from body.motion import Motion
+from body.sampling import sample_quaternions, sampling
+from body.skeleton import MVN_TO_SMPL, REST_TO_WORLD, forward_kinematics, local_from_global
 
 POSES = ("npose", "tpose")
 # Device kinds whose orientation has no shared magnetic north (yaw from gyro integration only), so
@@ -404,65 +406,6 @@ def fill_untracked(segments: Mapping[str, np.ndarray]) -> np.ndarray:
     return np.stack([result[j] for j in range(len(SMPL_JOINTS))], axis=-2)
 
 
-# ---- the calibrate job --------------------------------------------------------------------------
-def _window_orientations(session, device_id: str, start_ns: int, end_ns: int) -> tuple[np.ndarray, str]:
-    """The device's first sensor's orientations with session time in [start_ns, end_ns]."""
-    rows, sensor = [], ""
-    for sample in session.samples(device_id):
-        t = sample.session_time_ns
-        if sample.quaternion is None or t is None or not start_ns <= t <= end_ns:
-            continue
-        rows.append(sample.quaternion[0])
-        sensor = sample.sensors[0]
-    return np.array(rows, dtype=np.float64).reshape(-1, 4), sensor
-
-
-def calibrate_session(path, *, pose: str, at_s: float, window_s: float = 1.0) -> dict:
-    """Calibrate every device with a "segment" in the session at ``path`` on the still window
-    [at_s, at_s + window_s] of session time, store the result as the session's "calibration"
-    metadata record (ingest.session_edit.add_session_metadata) and return its summary.
-
-    A device that carries several sensors is calibrated on its first sensor (its "segment" names
-    one body segment)."""
-    from ingest.session_edit import add_session_metadata
-    from ingest.session_reader import open_session
-
-    if pose not in POSES:
-        raise UsageError(f"pose must be one of {', '.join(POSES)}, not {pose!r}")
-    if not (math.isfinite(at_s) and at_s >= 0):
-        raise UsageError(f"--at must be a time >= 0 s in the session, got {at_s}")
-    if not (math.isfinite(window_s) and window_s > 0):
-        raise UsageError(f"the window must be > 0 s, got {window_s}")
-    session = open_session(path)
-    if session.recovered:
-        raise UsageError(f"{path} needs recovery (the recorder did not finish it) and is not edited: "
-                         f"`cli.py inspect {path}` shows what it holds")
-    devices = [d for d in session.devices.values() if d.segment]
-    if not devices:
-        raise InputError(f"{path}: no device has a body segment; record trackers with ?segment=NAME")
-    start_ns, end_ns = round(at_s * NS_PER_S), round((at_s + window_s) * NS_PER_S)
-    windows = []
-    for d in devices:
-        q, sensor = _window_orientations(session, d.device_id, start_ns, end_ns)
-        if len(q) == 0:
-            raise InputError(f"{path}: device {d.device_id!r} ({d.segment}) has no orientation samples "
-                             f"between {at_s:g} and {at_s + window_s:g} s of session time")
-        windows.append(TrackerWindow(d.device_id, d.segment, q, sensor=sensor, kind=d.kind))
-    try:
-        calibration = calibrate(windows, pose, start_s=at_s, end_s=at_s + window_s)
-    except InputError as error:
-        raise InputError(f"{path}: {error}") from None
-    add_session_metadata(path, "calibration", calibration.to_metadata())
-    return {
-        "path": str(path), "pose": pose, "window_s": [at_s, at_s + window_s],
-        "heading_deg": math.degrees(calibration.heading_rad), "central": calibration.central,
-        "trackers": [{"device_id": t.device_id, "segment": t.segment, "kind": t.kind, "samples": t.samples,
-                      "spread_deg": round(t.spread_deg, 3), "yaw_reset": not t.shared_heading,
-                      "yaw_offset_deg": math.degrees(t.yaw_offset_rad),
-                      "mount_quaternion": [float(v) for v in t.mount]} for t in calibration.trackers],
-    }
-
-
 # ---- a session's trackers as a Motion ---------------------------------------------------------
 # A tracker's neighbouring samples further apart than this leave the frames between them invalid:
 # 0.25 s is several dropped samples even at 30 Hz, and a limb moves tens of degrees in it.
@@ -483,70 +426,23 @@ class TrackerStream:
         return float(1.0 / np.median(np.diff(self.time_s))) if len(self.time_s) > 1 else 0.0
 
 
-def tracker_stream(session, device_id: str) -> TrackerStream:
-    """The device's first-sensor orientations by session time; invalid quaternions and samples whose
-    time does not increase are dropped (a duplicated datagram, a clock step back)."""
-    times, rows = [], []
-    for sample in session.samples(device_id):
-        if sample.quaternion is None or sample.session_time_ns is None:
-            continue
-        times.append(sample.session_time_ns)
-        rows.append(sample.quaternion[0])
-    t = np.array(times, dtype=np.int64)
-    q = np.array(rows, dtype=np.float64).reshape(-1, 4)
-    keep = quat_valid(q)
-    t, q = t[keep], q[keep]
-    order = np.argsort(t, kind="stable")
-    t, q = t[order], q[order]
-    rising = np.concatenate([[True], np.diff(t) > 0]) if len(t) else np.zeros(0, bool)
-    return TrackerStream(device_id, t[rising] / NS_PER_S, quat_normalize(q[rising]))
-
-
 def resample_stream(stream: TrackerStream, grid_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(quaternions (T, 4) slerped onto ``grid_s`` (inside the stream's span), (T,) True where the two
     samples around a grid time are at most MAX_GAP_S apart)."""
-    from fusion.motion import slerp
-
-    t = stream.time_s
-    i = np.clip(np.searchsorted(t, grid_s, side="right") - 1, 0, len(t) - 2)
-    span = t[i + 1] - t[i]
-    alpha = np.clip((grid_s - t[i]) / span, 0.0, 1.0)
-    return slerp(stream.quaternion[i], stream.quaternion[i + 1], alpha), span <= MAX_GAP_S
+    s = sampling(stream.time_s, grid_s)
+    # the span test alone: the grid may end a rounding step past the last sample (tracker_motion)
+    return sample_quaternions(stream.quaternion, s), stream.time_s[s.i1] - stream.time_s[s.i0] <= MAX_GAP_S
 
 
-def session_calibration(session) -> Calibration:
-    """The session's stored calibration; InputError saying how to make one when there is none."""
-    meta = session.metadata.get("calibration")
-    if not meta:
-        raise InputError(f"{session.path}: no calibration stored; run `cli.py calibrate {session.path} "
-                         "--pose npose --at SECONDS` on a still pose first")
-    try:
-        return Calibration.from_metadata(meta)
-    except InputError as error:
-        raise InputError(f"{session.path}: {error}") from None
-
-
-def motion_from_session_trackers(session, skeleton, *, rate_hz: float | None = None):
-    """The session's calibrated trackers as a Motion on ``skeleton`` (module docstring); returns
-    (Motion, summary dict). rate_hz: the grid rate (default: the slowest tracker's, to whole Hz)."""
-    from core.rotations import quat_to_matrix
-    from fusion.motion import Motion
-    from fusion.skeleton import forward_kinematics, local_from_global
-
-    calibration = session_calibration(session)
-    streams = {}
-    for t in calibration.trackers:
-        if t.device_id not in session.devices:
-            raise InputError(f"{session.path}: calibrated tracker {t.device_id!r} is not a device of the session")
-        stream = tracker_stream(session, t.device_id)
-        if len(stream.time_s) < 2:
-            raise InputError(f"{session.path}: tracker {t.device_id!r} has {len(stream.time_s)} orientation "
-                             "samples with session times; at least 2 are needed")
-        streams[t.device_id] = stream
+def tracker_motion(calibration: Calibration, streams: Mapping[str, TrackerStream], skeleton, *,
+                   rate_hz: float | None = None, where: str = "session", source: str = ""):
+    """Calibrated tracker streams {device_id: TrackerStream} as a Motion on ``skeleton`` (module
+    docstring); returns (Motion, summary dict). rate_hz: the grid rate (default: the slowest
+    tracker's, to whole Hz)."""
     start = max(s.time_s[0] for s in streams.values())
     end = min(s.time_s[-1] for s in streams.values())
     if not end > start:
-        raise InputError(f"{session.path}: the trackers' recordings do not overlap in session time "
+        raise InputError(f"{where}: the trackers' recordings do not overlap in session time "
                          f"(latest start {start:.3f} s, earliest end {end:.3f} s)")
     if rate_hz is None:
         rate_hz = max(1.0, float(round(min(s.rate_hz for s in streams.values()))))
@@ -568,8 +464,7 @@ def motion_from_session_trackers(session, skeleton, *, rate_hz: float | None = N
     joints = forward_kinematics(skeleton, local, trans).positions
     motion = Motion(poses=quat_to_axis_angle(matrix_to_quat(local)).reshape(len(grid), -1), trans=trans,
                     joints=np.array(joints), time=grid, mocap_framerate=float(rate_hz), valid=valid,
-                    source=f"session:{session.path} trackers {', '.join(streams)}",
-                    provenance=(~valid).astype(np.int8), provenance_names=TRACKER_PROVENANCE)
+                    source=source, provenance=(~valid).astype(np.int8), provenance_names=TRACKER_PROVENANCE)
     summary = {"frames": motion.frame_count, "rate_hz": float(rate_hz), "trackers": list(streams),
                "tracked_segments": [t.segment for t in calibration.trackers], "skeleton": skeleton.source,
                "invalid_frames": int((~valid).sum())}

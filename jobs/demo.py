@@ -8,25 +8,33 @@ hidapi-shaped replay device. The report compares what each device sent with what
 holds, and shows rates and clock estimates as `inspect` sees them.
 
 The fusion part (``fuse_demo``) writes the input files a capture would give, made by the project's
-own simulation (fusion.capture_sim: a person sitting down on a chair and getting up, seen by body
+own simulation (sim.capture: a person sitting down on a chair and getting up, seen by body
 sensors and by a 30 Hz Kinect with its usual defects), then runs the `fuse` job on them and compares
 the fused result with the simulation's ground truth.
 """
 from __future__ import annotations
 
+import json
 import tempfile
 import threading
 import time
 from pathlib import Path
 
+import numpy as np
+import open3d as o3d
+
+from body.motion import load_motion, save_motion
 from core.samples import Sample
 from devices.captures import read_capture
 from devices.decoding import decode_capture
 from devices.registry import KINDS
 from devices.replay import open_pty_replay, replay_udp
-from devices.streams import DURATION_S, SHIPPED, stream_path
 from devices.transports import free_udp_port
-from ingest.record_job import record_session
+from fusion import metrics
+from jobs.fuse import run_fuse
+from jobs.record import record_session
+from sim.capture import imu_in_scene, interpolate_motion, simulate_capture, sitting_motion
+from sim.streams import DURATION_S, SHIPPED, stream_path
 
 RECORD_MARGIN_S = 2.5  # recording runs this much longer than the streams, for start-up and drain
 STARTUP_S = 1.0  # time for the recorder to open its sockets and ports before the UDP devices send
@@ -97,13 +105,7 @@ FUSE_DEMO_S = 30.0  # seconds of simulated capture
 def write_demo_capture(folder: Path, duration_s: float = FUSE_DEMO_S, seed: int = 0):
     """The files of a simulated capture in ``folder``: inertial.npz (a Motion on the inertial clock),
     kinect_fits.npz (flat SMPL fits), chair_poses.npz, chair.ply (points on the chair). Returns the
-    capture (fusion.capture_sim.SimulatedCapture) for its ground truth."""
-    import numpy as np
-    import open3d as o3d
-
-    from fusion.capture_sim import simulate_capture, sitting_motion
-    from fusion.motion import save_motion
-
+    capture (sim.capture.SimulatedCapture) for its ground truth."""
     folder.mkdir(parents=True, exist_ok=True)
     capture = simulate_capture(sitting_motion(duration_s, 60.0, seed=seed), seed=seed)
     save_motion(capture.imu, folder / "inertial.npz")
@@ -121,11 +123,6 @@ def write_demo_capture(folder: Path, duration_s: float = FUSE_DEMO_S, seed: int 
 
 def fuse_demo(folder: Path) -> dict:
     """Simulate a capture into ``folder``, fuse it with the `fuse` job, score it against the truth."""
-    from fusion import metrics
-    from fusion.capture_sim import imu_in_scene, interpolate_motion
-    from fusion.fuse_job import run_fuse
-    from fusion.motion import load_motion
-
     folder = Path(folder)
     capture = write_demo_capture(folder)
     summary = run_fuse(folder / "inertial.npz", folder / "kinect_fits.npz", folder / "fused.npz",
@@ -147,3 +144,11 @@ def fuse_demo(folder: Path) -> dict:
             "true_time_offset_s": capture.true_time_offset_s,
             "mean_joint_error_cm_vs_truth": {k: round(v, 2) for k, v in error.items()},
             "foot_skating_cm": summary["foot_skating_cm"]}
+
+
+def run(args) -> int:
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    report = {"recording": record_demo(args.streams, args.out)}
+    report["fusion"] = fuse_demo(args.out.parent / "demo-fusion")
+    print(json.dumps(report, indent=2))
+    return 0 if report["recording"]["all_samples_recorded"] else 1

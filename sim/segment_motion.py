@@ -4,21 +4,19 @@ The project's recorded streams ("fake devices") are made from this motion by eac
 encoder, so they are ours to ship. The motion is a sit-to-stand cycle with arm swing, trunk
 twist and a head turn: enough variety to exercise every field of every codec.
 
-Run ``python -m devices.simulate OUT_DIR`` to regenerate the shipped streams (devices/streams.py
+Run ``python -m sim.segment_motion OUT_DIR`` to regenerate the shipped streams (sim/streams.py
 does the writing).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-from core.conventions import FOOT_CONTACTS, MVN_SEGMENTS, STANDARD_GRAVITY
+from core.body_motion import BodyMotion
+from core.conventions import FOOT_CONTACTS, MVN_PARENTS, MVN_SEGMENTS, STANDARD_GRAVITY
 from core.rotations import quat_conjugate, quat_from_axis_angle, quat_multiply, quat_rotate, quat_to_axis_angle
 
-# Parent of each MVN segment (index into MVN_SEGMENTS) and its origin in the parent's frame, metres,
+# Each MVN segment's origin in its parent's frame (core.conventions.MVN_PARENTS), metres,
 # body axes x forward, y left, z up (Xsens), for a person of about 1.75 m.
-MVN_PARENTS = (-1, 0, 1, 2, 3, 4, 5, 4, 7, 8, 9, 4, 11, 12, 13, 0, 15, 16, 17, 0, 19, 20, 21)
 MVN_OFFSETS_M = np.array(
     [
         [0.0, 0.0, 0.0],  # Pelvis (root, placed by the trajectory)
@@ -35,34 +33,6 @@ SEAT_DROP_M = 0.395  # keeps the ankles at standing height with the hips at 85 a
 # Earth's field at mid latitude, normalised to 1 as Xsens reports it: north and downwards.
 EARTH_FIELD_WORLD = np.array([0.0, 0.45, -0.89]) / np.linalg.norm([0.0, 0.45, -0.89])
 CONTACT_HEIGHT_M = 0.03  # heel / toe below this height count as in contact
-
-
-@dataclass(frozen=True)
-class BodyMotion:
-    """Ground-truth segment motion and the ideal sensor signals of a sensor on each segment.
-
-    Shapes: T frames, S = 23 segments. World Z up; quaternions (w, x, y, z); sensor frame = segment frame.
-    """
-
-    time_s: np.ndarray  # (T,)
-    segments: tuple[str, ...]  # (S,)
-    quaternion: np.ndarray  # (T, S, 4) segment orientation in the world
-    position: np.ndarray  # (T, S, 3) m, segment origin in the world
-    velocity: np.ndarray  # (T, S, 3) m/s world
-    free_acceleration: np.ndarray  # (T, S, 3) m/s^2 world, gravity removed
-    angular_velocity: np.ndarray  # (T, S, 3) rad/s world
-    angular_acceleration: np.ndarray  # (T, S, 3) rad/s^2 world
-    acceleration: np.ndarray  # (T, S, 3) m/s^2 sensor frame, with gravity (accelerometer)
-    rate_of_turn: np.ndarray  # (T, S, 3) rad/s sensor frame (gyroscope)
-    magnetic_field: np.ndarray  # (T, S, 3) sensor frame, normalised units
-    contacts: np.ndarray  # (T, 4) bool, core.conventions.FOOT_CONTACTS order
-
-    @property
-    def rate_hz(self) -> float:
-        return float(1.0 / np.median(np.diff(self.time_s)))
-
-    def segment_index(self, name: str) -> int:
-        return self.segments.index(name)
 
 
 def _smooth_step(x: np.ndarray) -> np.ndarray:
@@ -98,6 +68,15 @@ def _local_rotations(t: np.ndarray) -> np.ndarray:
     rv[:, 14, 0] = -0.3 * np.sin(2 * np.pi * 0.9 * t)
     rv[:, 0, 2] = np.deg2rad(20.0) * np.sin(2 * np.pi * 0.05 * t)  # slow heading change
     return rv
+
+
+def rest_origins() -> np.ndarray:
+    """(23, 3) m: the procedural body's segment origins at the identity pose (the T-pose), standing."""
+    origins = np.zeros((len(MVN_SEGMENTS), 3))
+    origins[0] = [0.0, 0.0, STANDING_PELVIS_HEIGHT_M]
+    for s in range(1, len(MVN_SEGMENTS)):
+        origins[s] = origins[MVN_PARENTS[s]] + MVN_OFFSETS_M[s]
+    return origins
 
 
 def generate_motion(duration_s: float = 4.0, rate_hz: float = 240.0, start_s: float = 0.0) -> BodyMotion:
@@ -156,18 +135,6 @@ def generate_motion(duration_s: float = 4.0, rate_hz: float = 240.0, start_s: fl
         rate_of_turn=quat_rotate(q_inv, omega[core]),
         magnetic_field=quat_rotate(q_inv, np.broadcast_to(EARTH_FIELD_WORLD, q.shape[:-1] + (3,))),
         contacts=contacts,
+        rest_origins=rest_origins(),
+        evaluate=generate_motion,  # another rate: regenerated, not interpolated
     )
-
-
-def resample(motion: BodyMotion, rate_hz: float) -> BodyMotion:
-    """The same motion evaluated at another rate (regenerated, not interpolated)."""
-    return generate_motion(duration_s=motion.time_s[-1] - motion.time_s[0] + 1.0 / motion.rate_hz,
-                           rate_hz=rate_hz, start_s=float(motion.time_s[0]))
-
-
-if __name__ == "__main__":
-    import sys
-
-    from devices.streams import write_shipped_streams
-
-    write_shipped_streams(sys.argv[1] if len(sys.argv) > 1 else "data/streams")

@@ -1,7 +1,7 @@
 """Retargeting between skeletons: MVN's 23 segments, any BVH hierarchy and the SMPL 24-joint tree.
 
 MVN -> SMPL (``motion_from_mvnx``)
-    The mapping is fusion/skeleton.py's MVN_TO_SMPL (pelvis; L5+L3 -> spine1, T12 -> spine2, T8 ->
+    The mapping is body/skeleton.py's MVN_TO_SMPL (pelvis; L5+L3 -> spine1, T12 -> spine2, T8 ->
     spine3; shoulders -> collars; toes -> feet; the hand segment drives wrist and hand). The rest
     offsets come from the MVNX identity frame (every segment frame = world; ``skeleton_from_mvnx``),
     so the SMPL global rotation of a joint is its segment orientation times REST_TO_WORLD and no
@@ -37,22 +37,20 @@ SMPL -> BVH (``motion_to_smpl_bvh``, ``motion_to_rig_bvh``)
     rest offsets from a BVH file, the same alignment A_j, B_j = M_f^T G_j A_j^T for mapped joints,
     unmapped rig joints keep a zero local rotation; each rig joint keeps its own rotation order.
     Onto Xsens MVN's rig (``motion_to_mvn_bvh``): the rig is generated on the Motion's skeleton
-    (fusion/mvn_rig.py, "MVN rig from a Motion") and driven through XSENS_BVH_MAP.
+    (body/mvn.py, "MVN rig from a Motion") and driven through XSENS_BVH_MAP.
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, replace
-from pathlib import Path
 from typing import Mapping
 
 import numpy as np
 
-from core.conventions import CM, FRAME_TO_WORLD, MVN_SEGMENTS, SMPL_JOINTS, SMPL_PARENTS
+from core.conventions import CM, FRAME_TO_WORLD, SMPL_JOINTS, SMPL_PARENTS
 from core.errors import InputError, UsageError
 from core.rotations import matrix_to_quat, quat_to_axis_angle
-from fusion.motion import Motion
-from fusion.skeleton import (
+from body.motion import Motion
+from body.skeleton import (
     JOINT_INDEX,
     REST_TO_WORLD,
     Skeleton,
@@ -61,13 +59,12 @@ from fusion.skeleton import (
     offsets_from_joints,
     pose_to_matrices,
     skeleton_from_height,
-    skeleton_from_mvnx,
     smpl_rotations_from_mvn,
 )
-from ingest.bvh import Bvh, BvhJoint
+from body.rig import Bvh, BvhJoint
 
 # ---- joint-name maps ------------------------------------------------------------------------------
-# Xsens MVN's BVH export (shared/data/real/xsens_upperbody_take.bvh, fusion/mvn_rig.MVN_BVH_RIG):
+# Xsens MVN's BVH export (shared/data/real/xsens_upperbody_take.bvh, body.mvn.MVN_BVH_RIG):
 # Chest..Chest4 are the L5, L3, T12, T8 segments; as in MVN_TO_SMPL, T12 is spine2 and T8 spine3,
 # and Chest (L5, jointed at jL5S1) is spine1. Chest2 (L3) has no SMPL joint: its rotation is carried
 # by its child. SMPL's hands (the palm) have no MVN BVH joint.
@@ -104,9 +101,10 @@ BVH_UNITS = {"cm": CM, "m": 1.0}
 BVH_UP = {"y": "YUP", "z": "ENU"}  # file up axis -> core.conventions frame of the file
 
 
-def load_joint_map(spec: str | Path | Mapping[str, str] | None, bvh: Bvh | None = None) -> dict[str, str]:
-    """A {bvh_name: smpl_name} map from a preset name ("smpl", "xsens", "cmu"), a JSON file, a
-    mapping, or None (the preset that matches most of ``bvh``'s joint names)."""
+def resolve_joint_map(spec: str | Mapping[str, str] | None, bvh: Bvh | None = None, where: str = "joint map") -> dict[str, str]:
+    """A {bvh_name: smpl_name} map from a preset name ("smpl", "xsens", "cmu"), a mapping, or None
+    (the preset that matches most of ``bvh``'s joint names). A map file is read by
+    ingest.motion_files.load_joint_map, which hands its mapping here."""
     if spec is None:
         if bvh is None:
             raise UsageError("a joint map or a BVH to choose a preset for is needed")
@@ -116,20 +114,13 @@ def load_joint_map(spec: str | Path | Mapping[str, str] | None, bvh: Bvh | None 
             raise UsageError(f"no preset joint map ({', '.join(PRESET_MAPS)}) fits this BVH's joints "
                              f"({', '.join(bvh.names[:6])}, ...): give a map file")
         return dict(PRESET_MAPS[best])
-    if isinstance(spec, Mapping):
-        mapping, where = dict(spec), "joint map"
-    elif str(spec) in PRESET_MAPS:
-        return dict(PRESET_MAPS[str(spec)])
-    else:
-        path = Path(spec)
-        where = str(path)
-        try:
-            mapping = json.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise UsageError(f"{path}: no such joint map file (presets: {', '.join(PRESET_MAPS)})") from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise InputError(f"{path}: not a JSON joint map ({exc})") from None
-    if not isinstance(mapping, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in mapping.items()):
+    if not isinstance(spec, Mapping):
+        if str(spec) in PRESET_MAPS:
+            return dict(PRESET_MAPS[str(spec)])
+        raise UsageError(f"{spec!r} is no preset joint map ({', '.join(PRESET_MAPS)}); a map file is read "
+                         "through ingest.motion_files.load_joint_map")
+    mapping = dict(spec)
+    if not all(isinstance(k, str) and isinstance(v, str) for k, v in mapping.items()):
         raise InputError(f"{where}: a joint map is a JSON object of {{bvh_name: smpl_name}} strings")
     unknown = sorted(set(mapping.values()) - set(SMPL_JOINTS))
     if unknown:
@@ -142,26 +133,19 @@ def load_joint_map(spec: str | Path | Mapping[str, str] | None, bvh: Bvh | None 
 
 
 # ---- MVN -> SMPL ----------------------------------------------------------------------------------
-def motion_from_mvnx(take, skeleton: Skeleton | None = None) -> Motion:
-    """An MVNX take as a Motion (see the module docstring); skeleton default: the MVNX subject's."""
-    file = take.file
-    labels = file.subject.segment_labels
-    missing = [s for s in MVN_SEGMENTS if s not in labels]
-    if missing:
-        raise InputError(f"{file.path}: the subject lacks the MVN segments {', '.join(missing)}")
-    sk = skeleton_from_mvnx(take) if skeleton is None else skeleton
-    columns = [labels.index(s) for s in MVN_SEGMENTS]
-    glob = smpl_rotations_from_mvn(take.orientation[:, columns])
+def motion_from_mvn_segments(orientation: np.ndarray, pelvis: np.ndarray, time_s: np.ndarray, skeleton: Skeleton, *,
+                             frame_rate: float = 0.0, foot_contacts: np.ndarray | None = None,
+                             source: str = "") -> Motion:
+    """MVN segment orientations (T, 23, 4) (MVN_SEGMENTS order, Z-up world) and the Pelvis segment
+    position (T, 3) as a Motion on ``skeleton`` (see the module docstring)."""
+    glob = smpl_rotations_from_mvn(orientation)
     local = local_from_global(glob)
-    pelvis = take.position[:, labels.index("Pelvis")]
-    trans = pelvis - sk.offsets[0]  # SMPL: pelvis = trans + offsets[0]
-    joints = forward_kinematics(sk, local, trans).positions
-    contacts = take.arrays.get("foot_contacts")
-    rate = file.subject.frame_rate
+    trans = pelvis - skeleton.offsets[0]  # SMPL: pelvis = trans + offsets[0]
+    joints = forward_kinematics(skeleton, local, trans).positions
     return Motion(poses=quat_to_axis_angle(matrix_to_quat(local)).reshape(-1, 72), trans=trans,
-                  joints=np.array(joints), time=take.time_ms / 1000.0,
-                  mocap_framerate=float(rate) if np.isfinite(rate) and rate > 0 else 0.0,
-                  foot_contacts=None if contacts is None else contacts > 0.5, source=f"mvnx:{file.path}")
+                  joints=np.array(joints), time=time_s,
+                  mocap_framerate=float(frame_rate) if np.isfinite(frame_rate) and frame_rate > 0 else 0.0,
+                  foot_contacts=foot_contacts, source=source)
 
 
 # ---- rig geometry -----------------------------------------------------------------------------------
@@ -301,7 +285,7 @@ def motion_from_bvh(bvh: Bvh, joint_map: Mapping[str, str] | None = None, skelet
                     *, scale: float | None = None, where: str = "BVH") -> Motion:
     """Any BVH as a Motion on the SMPL skeleton (module docstring). scale: metres per file unit
     (None: cm or m by the rig's size); skeleton default: ``skeleton_from_bvh``."""
-    joint_map = load_joint_map(joint_map, bvh)
+    joint_map = resolve_joint_map(joint_map, bvh)
     found = _mapped(bvh, joint_map, where)
     frame = _frame_of(bvh, found, where, scale)
     sk = skeleton_from_bvh(bvh, joint_map, frame, where) if skeleton is None else skeleton
@@ -396,7 +380,7 @@ def _depth_first(joints: list[BvhJoint]) -> list[BvhJoint]:
 def motion_to_rig_bvh(motion: Motion, rig: Bvh, joint_map: Mapping[str, str] | None = None,
                       skeleton: Skeleton | None = None, *, scale: float | None = None, where: str = "rig") -> Bvh:
     """A Motion onto another rig given as a BVH (its hierarchy, rest offsets, rotation orders)."""
-    joint_map = load_joint_map(joint_map, rig)
+    joint_map = resolve_joint_map(joint_map, rig)
     found = _mapped(rig, joint_map, where)
     frame = _frame_of(rig, found, where, scale)
     sk = skeleton_from_motion(motion) if skeleton is None else skeleton
@@ -428,52 +412,13 @@ def motion_to_rig_bvh(motion: Motion, rig: Bvh, joint_map: Mapping[str, str] | N
 
 
 def motion_to_mvn_bvh(motion: Motion, skeleton: Skeleton | None = None) -> Bvh:
-    """A Motion on Xsens MVN's BVH rig (fusion.mvn_rig.mvn_rig_from_skeleton: MVN's joint names,
+    """A Motion on Xsens MVN's BVH rig (body.mvn.mvn_rig_from_skeleton: MVN's joint names,
     hierarchy, Y X Z channels and cm), the rig built on ``skeleton`` (default: the Motion's own,
     ``skeleton_from_motion``) and driven through XSENS_BVH_MAP. The rig's rest pose is the skeleton's
     T-pose, so every alignment A_j is the axis change alone; Chest2 keeps a zero local rotation.
     Reading the file back with ``motion_from_bvh(bvh, "xsens")`` returns the Motion's joints (the
     hands, which the MVN rig lacks, follow the wrists)."""
-    from fusion.mvn_rig import mvn_rig_from_skeleton
+    from body.mvn import mvn_rig_from_skeleton
 
     sk = skeleton_from_motion(motion) if skeleton is None else skeleton
     return motion_to_rig_bvh(motion, mvn_rig_from_skeleton(sk), XSENS_BVH_MAP, sk, scale=CM, where="MVN rig")
-
-
-# ---- a session's MVN stream -> SMPL --------------------------------------------------------------------
-def motion_from_session_mvn(session, skeleton: Skeleton | None = None, *, device_id: str | None = None,
-                            character: int | None = None, require_own: bool = False,
-                            fallback: Skeleton | None = None) -> tuple[Motion, dict]:
-    """A session's xsens-mvn stream as a Motion: the stream is written as MVNX (ingest.mvnx_writer, in a
-    temporary folder: segment points from its type-13 scale packets, one normal frame per pose) and
-    retargeted as an MVNX take (``motion_from_mvnx``, MVN_TO_SMPL). Skeleton: ``skeleton`` when
-    given, else the stream's own (its scale packets' points, ``skeleton_from_mvnx``), else
-    ``fallback`` (a 1.75 m body when None) where the stream lacks some points; ``require_own``
-    makes that lack an InputError. Time: seconds from the stream's first pose on the device clock.
-    Returns (Motion, summary)."""
-    import tempfile
-
-    from ingest.mvnx import load_mvnx
-    from ingest.mvnx_writer import write_session_mvnx
-
-    with tempfile.TemporaryDirectory(prefix="couch-mvn-") as tmp:
-        path = Path(tmp) / "stream.mvnx"
-        written = write_session_mvnx(session, path, device_id=device_id, character=character)
-        where = f"{session.path} device {written['device_id']}"
-        try:
-            take = load_mvnx(path)
-            sk, own = skeleton, False
-            if sk is None:
-                try:
-                    sk, own = skeleton_from_mvnx(take), True
-                except InputError:
-                    if require_own:
-                        raise
-                    sk = fallback or skeleton_from_height(1.75)
-            motion = motion_from_mvnx(take, sk)
-        except InputError as error:  # name the session, not the temporary file
-            raise InputError(str(error).replace(str(path), where)) from None
-    motion = replace(motion, source=f"session:{session.path} xsens-mvn {written['device_id']}")
-    return motion, {"frames": motion.frame_count, "device_id": written["device_id"],
-                    "character": written["character"], "rate_hz": motion.mocap_framerate,
-                    "skeleton": "stream segment points" if own else sk.source}

@@ -2,7 +2,7 @@
 interchange file: a Motion npz").
 
 On disk the npz carries AMASS's keys, so AMASS loaders read it: poses (T, 72) SMPL or (T, 156)
-SMPL+H axis-angle in SMPL's body frame (root rotation into the Z-up world, see fusion/skeleton.py),
+SMPL+H axis-angle in SMPL's body frame (root rotation into the Z-up world, see body/skeleton.py),
 trans (T, 3) m, betas (B,), gender (a 0-d string), mocap_framerate (0-d float, Hz). Our keys:
 joints (T, 24, 3) world positions m, foot_contacts (T, 4) bool in core.conventions.FOOT_CONTACTS
 order, time (T,) s, valid (T,) bool, source (0-d string), provenance (T,) int8 codes into
@@ -29,6 +29,7 @@ from core.files import atomic_output, finite_floats, load_npz
 from core.conventions import FOOT_CONTACTS
 from core.errors import InputError, UsageError
 from core.rotations import quat_from_axis_angle, quat_multiply, quat_to_axis_angle
+from body.sampling import sample_cubic, sample_linear, sample_nearest, sample_quaternions, sampling
 
 MOTION_FORMAT = "couch-mocap motion 1"
 SMPL_POSE_DIM = 72
@@ -126,29 +127,39 @@ class Motion:
         return replace(self, poses=poses)
 
     def resample(self, fps: float) -> "Motion":
-        """The motion on a uniform grid at ``fps`` from time[0] to time[-1]: slerp for rotations,
-        linear for trans and joints, nearest for foot contacts, valid and provenance."""
+        """The motion on a uniform grid at ``fps`` from time[0] to time[-1] (``at_times``, linear
+        positions)."""
         if not np.isfinite(fps) or fps <= 0:
             raise UsageError(f"fps must be positive, not {fps}")
         t = self.time
         count = int(np.floor((t[-1] - t[0]) * fps + 1e-9)) + 1
         new_t = t[0] + np.arange(count) / fps
-        i = np.clip(np.searchsorted(t, new_t, side="right") - 1, 0, max(len(t) - 2, 0))
         if len(t) == 1:
             return replace(self, time=new_t, mocap_framerate=float(fps))
-        alpha = np.clip((new_t - t[i]) / (t[i + 1] - t[i]), 0.0, 1.0)
-        nearest = np.where(alpha < 0.5, i, i + 1)
+        return self.at_times(new_t, fps=float(fps))
+
+    def at_times(self, times: np.ndarray, *, positions: str = "linear", fps: float | None = None) -> "Motion":
+        """The motion at ``times`` (s, on its own clock; outside its span the end frames hold) by
+        body.sampling: rotations by slerp, trans and joints "linear" or "cubic" (a C2 spline, for
+        derivatives that are the motion's own), foot contacts, valid and provenance from the nearest
+        frame. fps: the result's frame rate (default: from the median step of ``times``)."""
+        if positions not in ("linear", "cubic"):
+            raise UsageError(f"positions are sampled 'linear' or 'cubic', not {positions!r}")
+        times = np.asarray(times, dtype=np.float64)
+        s = sampling(self.time, times)
         joints_n = self.poses.shape[1] // 3
         q = quat_from_axis_angle(self.poses.reshape(-1, joints_n, 3))
-        poses = quat_to_axis_angle(slerp(q[i], q[i + 1], alpha[:, None])).reshape(count, -1)
-
-        def lerp(a: np.ndarray) -> np.ndarray:
-            w = alpha.reshape((-1,) + (1,) * (a.ndim - 1))
-            return a[i] * (1.0 - w) + a[i + 1] * w
-
-        return replace(self, poses=poses, trans=lerp(self.trans), joints=lerp(self.joints), time=new_t,
-                       mocap_framerate=float(fps), foot_contacts=self.foot_contacts[nearest],
-                       valid=self.valid[nearest], provenance=self.provenance[nearest])
+        poses = quat_to_axis_angle(sample_quaternions(q, s)).reshape(times.size, -1)
+        if positions == "cubic":
+            trans = sample_cubic(self.time, self.trans, times, s)
+            joints = sample_cubic(self.time, self.joints, times, s)
+        else:
+            trans, joints = sample_linear(self.trans, s), sample_linear(self.joints, s)
+        if fps is None:
+            fps = float(1.0 / np.median(np.diff(times))) if times.size > 1 else self.mocap_framerate
+        return replace(self, poses=poses, trans=trans, joints=joints, time=times, mocap_framerate=float(fps),
+                       foot_contacts=sample_nearest(self.foot_contacts, s), valid=sample_nearest(self.valid, s),
+                       provenance=sample_nearest(self.provenance, s))
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The npz's arrays, by key."""
@@ -160,22 +171,6 @@ class Motion:
             "provenance_names": np.array(self.provenance_names, dtype=str),
             "motion_format": np.array(MOTION_FORMAT),
         }
-
-
-def slerp(q0: np.ndarray, q1: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-    """Spherical interpolation of unit quaternions (..., 4) at fractions alpha (broadcast to (...))."""
-    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
-    q1 = np.where(dot < 0, -q1, q1)  # the short way round
-    dot = np.abs(dot)
-    alpha = np.asarray(alpha, dtype=np.float64)[..., None]
-    angle = np.arccos(np.clip(dot, -1.0, 1.0))
-    sin = np.sin(angle)
-    near = sin < 1e-9  # (nearly) equal rotations: the linear blend is exact to rounding
-    safe = np.where(near, 1.0, sin)
-    w0 = np.where(near, 1.0 - alpha, np.sin((1.0 - alpha) * angle) / safe)
-    w1 = np.where(near, alpha, np.sin(alpha * angle) / safe)
-    out = w0 * q0 + w1 * q1
-    return out / np.linalg.norm(out, axis=-1, keepdims=True)
 
 
 # ---- validation -----------------------------------------------------------------------------------

@@ -32,20 +32,22 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 from scipy.ndimage import gaussian_filter1d
 
 from core.conventions import CM, DEG, FOOT_CONTACTS
 from core.errors import InputError, UsageError
 from core.rotations import matrix_to_quat, quat_from_axis_angle, quat_to_axis_angle
-from fusion.chair import ChairPoses
-from fusion.contacts import motion_contacts, planted_heights
-from fusion.motion import Motion, slerp
-from fusion.skeleton import (
+from body.fits import ChairPoses, KinectFits
+from body.contacts import motion_contacts, planted_heights
+from body.motion import Motion
+from body.sampling import sample_cubic, sample_quaternions, sampling
+from body.skeleton import (
     JOINT_COUNT, JOINT_INDEX, REST_TO_WORLD, Skeleton, axis_angle_to_matrix, forward_kinematics,
     local_from_global, pose_to_matrices, skeleton_from_height,
 )
-from ingest.smpl_fits import KinectFits
+from ingest.motion_files import read_motion
+from ingest.mvnx import load_mvnx
+from ingest.mvnx_motion import contacts_from_mvnx, skeleton_from_mvnx
 
 J = JOINT_INDEX
 SIDES = ("left", "right")
@@ -596,15 +598,10 @@ def _segment_rotation(bone: np.ndarray, hinge: np.ndarray, rest_offset: np.ndarr
 
 # ---- the real take ----------------------------------------------------------------------------------
 def real_take(path: str | Path) -> tuple[Motion, Skeleton]:
-    """The MVNX take at ``path`` as a Motion (ingest.convert.read_motion, the subject's own skeleton)
-    and that skeleton. Contacts: the take's own where they mean something (fusion.contacts.
+    """The MVNX take at ``path`` as a Motion (ingest.motion_files.read_motion, the subject's own skeleton)
+    and that skeleton. Contacts: the take's own where they mean something (ingest.mvnx_motion.
     contacts_from_mvnx); otherwise (no footContacts, or an upper-body configuration that writes a
-    constant 1) detected from the joints by fusion.contacts.motion_contacts with its floor estimate."""
-    from fusion.contacts import contacts_from_mvnx
-    from fusion.skeleton import skeleton_from_mvnx
-    from ingest.convert import read_motion
-    from ingest.mvnx import load_mvnx
-
+    constant 1) detected from the joints by body.contacts.motion_contacts with its floor estimate."""
     path = Path(path)
     if path.suffix.lower() != ".mvnx":
         raise UsageError(f"{path}: the real take is an .mvnx file")
@@ -619,9 +616,9 @@ def real_take(path: str | Path) -> tuple[Motion, Skeleton]:
 
 # ---- interpolation ----------------------------------------------------------------------------------
 def interpolate_motion(motion: Motion, times: np.ndarray) -> Motion:
-    """``motion`` at ``times`` (s, on the motion's clock, within its span): rotations by slerp, trans
-    and joints by a cubic spline (C2, so the jerk measured on the result is the motion's own, not
-    kinks of a linear interpolation), contacts, valid and provenance from the nearest frame."""
+    """``motion`` at ``times`` (s, on the motion's clock, within its span): Motion.at_times with cubic
+    positions (C2, so the jerk measured on the result is the motion's own, not kinks of a linear
+    interpolation); rotations by slerp, contacts, valid and provenance from the nearest frame."""
     times = np.asarray(times, dtype=np.float64)
     t = motion.time
     if times.ndim != 1 or times.size == 0 or not np.all(np.isfinite(times)):
@@ -630,20 +627,7 @@ def interpolate_motion(motion: Motion, times: np.ndarray) -> Motion:
         raise UsageError(f"times {times.min():.3f}..{times.max():.3f} s leave the motion's span {t[0]:.3f}..{t[-1]:.3f} s")
     if t.size < 2:
         raise InputError("a motion of one frame cannot be interpolated")
-    times = np.clip(times, t[0], t[-1])
-    i = np.clip(np.searchsorted(t, times, side="right") - 1, 0, t.size - 2)
-    alpha = (times - t[i]) / (t[i + 1] - t[i])
-    nearest = np.where(alpha < 0.5, i, i + 1)
-    q = quat_from_axis_angle(motion.smpl_poses.reshape(-1, JOINT_COUNT, 3))
-    poses = quat_to_axis_angle(slerp(q[i], q[i + 1], alpha[:, None])).reshape(times.size, -1)
-    spline_ok = t.size >= 4
-    trans = CubicSpline(t, motion.trans)(times) if spline_ok else motion.trans[i] + (motion.trans[i + 1] - motion.trans[i]) * alpha[:, None]
-    joints = (CubicSpline(t, motion.joints.reshape(t.size, -1))(times).reshape(-1, JOINT_COUNT, 3) if spline_ok else
-              motion.joints[i] + (motion.joints[i + 1] - motion.joints[i]) * alpha[:, None, None])
-    rate = float(1.0 / np.median(np.diff(times))) if times.size > 1 else motion.mocap_framerate
-    return replace(motion, poses=poses, trans=trans, joints=joints, time=times, mocap_framerate=rate,
-                   foot_contacts=motion.foot_contacts[nearest], valid=motion.valid[nearest],
-                   provenance=motion.provenance[nearest])
+    return motion.at_times(np.clip(times, t[0], t[-1]), positions="cubic")
 
 
 def _sample_local(motion: Motion, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -652,12 +636,9 @@ def _sample_local(motion: Motion, times: np.ndarray) -> tuple[np.ndarray, np.nda
     t = motion.time
     if times.shape == t.shape and np.allclose(times, t, rtol=0.0, atol=1e-9):
         return pose_to_matrices(motion.smpl_poses), motion.trans.copy()
-    i = np.clip(np.searchsorted(t, times, side="right") - 1, 0, t.size - 2)
-    alpha = np.clip((times - t[i]) / (t[i + 1] - t[i]), 0.0, 1.0)
+    s = sampling(t, times)
     q = quat_from_axis_angle(motion.smpl_poses.reshape(-1, JOINT_COUNT, 3))
-    local = pose_to_matrices(slerp(q[i], q[i + 1], alpha[:, None]))
-    trans = CubicSpline(t, motion.trans)(times) if t.size >= 4 else motion.trans[i] + (motion.trans[i + 1] - motion.trans[i]) * alpha[:, None]
-    return local, trans
+    return pose_to_matrices(sample_quaternions(q, s)), sample_cubic(t, motion.trans, times, s)
 
 
 # ---- the simulated inputs ---------------------------------------------------------------------------
@@ -756,7 +737,7 @@ class SimulatedCapture:
     truth: scene frame, Kinect clock, the truth's rate; what the fused output is compared with.
     imu: IMU world and clock, InertialDefects.rate_hz, contact flags with errors.
     fits: Kinect clock, scene frame, valid flags, betas zeros.
-    chair_poses / chair_mesh_points: the chair's per-frame fitted poses (fusion.chair.ChairPoses, chair
+    chair_poses / chair_mesh_points: the chair's per-frame fitted poses (body.fits.ChairPoses, chair
       frame -> scene, Kinect clock) and points on its seat and backrest (chair frame).
     true_time_offset_s: kinect_time - imu_time of the same instant.
     imu_to_scene: (R (3, 3), t (3,)), x_scene = R x_imu + t: the IMU world's true placement (without
@@ -929,7 +910,7 @@ def _simulate_fits(truth: Motion, sk: Skeleton, d: KinectDefects, seed: int):
 
 def _simulate_chair(chair: Chair, kinect_time: np.ndarray, d: KinectDefects, seed: int) -> ChairPoses:
     """The chair's fitted pose per Kinect frame: the true placement with jitter; invalid frames hold
-    the identity and zeros (fusion.chair.ChairPoses' convention)."""
+    the identity and zeros (body.fits.ChairPoses' convention)."""
     f = kinect_time.size
     rng = _rng(seed, 20)
     jitter = axis_angle_to_matrix(_white_rotvecs(rng, (f,), d.chair_rotation_jitter_deg * DEG))

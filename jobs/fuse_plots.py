@@ -15,7 +15,7 @@ import numpy as np
 
 from core.conventions import FOOT_CONTACTS
 from core.files import atomic_output
-from fusion.contacts import contact_points
+from body.contacts import contact_points
 
 
 def _figure(rows: int = 1, cols: int = 1, height: float = 3.2):

@@ -1,0 +1,1 @@
+"""The body model on arrays: the SMPL tree and FK, skeletons, the Motion type, retargeting between rigs, calibration and contact maths."""
