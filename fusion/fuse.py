@@ -4,7 +4,7 @@ one fused Motion in the scene (Kinect) frame, on the Kinect clock.
 Steps, each in its own module:
 1. time: the offset (and drift) between the two clocks (fusion.sync), or the user's --offset;
 2. the output grid: the inertial frame rate over the time both inputs cover, on the Kinect clock;
-   both inputs sampled onto it (slerp), gaps kept as gaps (fusion.merge.sampling);
+   both inputs sampled onto it (slerp), gaps kept as gaps (body.sampling.sampling);
 3. space: the rigid transform from the inertial world into the scene, robust to bad fits, then the
    slow heading and position drift of the inertial system (fusion.align);
 4. the chair: its pose averaged over the session and the joints it touches (fusion.chair);

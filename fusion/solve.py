@@ -60,7 +60,6 @@ ANCESTORS = tuple(_chain(j) for j in range(JOINT_COUNT))
 # (joint j, strict ancestor k) pairs, and the (24, P) matrix that sums a per-pair quantity onto k
 _PAIR_J = np.array([j for j in range(JOINT_COUNT) for _ in ANCESTORS[j]])
 _PAIR_K = np.array([k for j in range(JOINT_COUNT) for k in ANCESTORS[j]])
-_PAIR_INCIDENCE = (np.arange(JOINT_COUNT)[:, None] == _PAIR_K[None, :]).astype(np.float64)
 _ANCESTOR_MATRIX = np.zeros((JOINT_COUNT, JOINT_COUNT))  # [j, k] = 1: k is above j
 _ANCESTOR_MATRIX[_PAIR_J, _PAIR_K] = 1.0
 _DESCENDANT_MATRIX = np.ascontiguousarray(_ANCESTOR_MATRIX.T)
@@ -313,18 +312,27 @@ class _Window:
         gw += _matvec(self.glob, gd)
         return gw * self.free, gu * self.free
 
+    def _levers(self, w: np.ndarray) -> np.ndarray:
+        """(24, 3, 3, N): for each joint k, sum over the joints j below it of w_j r r^T, r = p_j - p_k,
+        from subtree moments of w, w p and w p p^T (positions relative to the pelvis: nothing large to
+        cancel). A rotation increment about k moves joint j by a x r, so w_j |a x r|^2 summed is
+        a^T (trace(M) I - M) a: both preconditioners take their lever arms from here."""
+        p = self.rel_pos
+        n = self.n
+        wp = w[:, None] * p  # (24, 3, N)
+        s0 = _DESCENDANT_MATRIX @ w  # (24, N)
+        s1 = (_DESCENDANT_MATRIX @ wp.reshape(JOINT_COUNT, -1)).reshape(JOINT_COUNT, 3, n)
+        s2 = (_DESCENDANT_MATRIX @ (wp[:, :, None] * p[:, None]).reshape(JOINT_COUNT, -1)).reshape(JOINT_COUNT, 3, 3, n)
+        ps1 = p[:, :, None] * s1[:, None]  # p_k s1^T
+        return s2 - ps1 - np.swapaxes(ps1, 1, 2) + s0[:, None, None] * p[:, :, None] * p[:, None]
+
     def preconditioner(self, damping: float) -> tuple[np.ndarray, np.ndarray]:
         """Inverse 3x3 blocks of the Gauss-Newton matrix's diagonal, per joint and frame (world frame):
-        for joint k, sum over the joints j below it of w_j (|r|^2 I - r r^T), r = p_j - p_k."""
+        for joint k, sum over the joints j below it of w_j (|r|^2 I - r r^T), r = p_j - p_k (``_levers``)."""
         w = self.w_pos + (6.0 * self.lam_acc if self.n > 2 else 0.0)  # D2^T D2 has 6 on its diagonal
-        r = self.pos[_PAIR_J] - self.pos[_PAIR_K]  # (P, 3, N)
-        wj = w[_PAIR_J]  # (P, N)
-        pair = -(wj[:, None, None, :] * r[:, :, None, :]) * r[:, None, :, :]  # (P, 3, 3, N)
-        rr = wj * (r * r).sum(1)
-        for a in range(3):
-            pair[:, a, a] += rr
-        block = (_PAIR_INCIDENCE @ pair.reshape(len(_PAIR_J), -1)).reshape(JOINT_COUNT, 3, 3, self.n)
-        iso = self.w_rot + (2.0 * self.lam_rot if self.n > 1 else 0.0) + damping
+        block = -self._levers(w)
+        trace = -np.einsum("jaan->jn", block)
+        iso = trace + self.w_rot + (2.0 * self.lam_rot if self.n > 1 else 0.0) + damping
         for a in range(3):
             block[:, a, a] += iso
         trans_diag = w.sum(0) + damping
@@ -345,15 +353,8 @@ class _Window:
         d = np.empty((systems, n))
         c = np.empty((systems, n))
         lam = np.full((systems, 1), self.lam_rot)
-        # sum over the joints j below k of w_j (p_j - p_k)_b^2, per axis b, from subtree moments of w, w p, w p^2
-        # (positions relative to the pelvis: nothing large to cancel)
-        p = self.rel_pos
-        for target, weight in ((d, self.w_pos), (c, None)):
-            w = np.ones((JOINT_COUNT, n)) if weight is None else weight
-            s0 = _DESCENDANT_MATRIX @ w  # (24, N)
-            s1 = (_DESCENDANT_MATRIX @ (w[:, None] * p).reshape(JOINT_COUNT, -1)).reshape(JOINT_COUNT, 3, n)
-            s2 = (_DESCENDANT_MATRIX @ (w[:, None] * p * p).reshape(JOINT_COUNT, -1)).reshape(JOINT_COUNT, 3, n)
-            spread = s2 - 2.0 * p * s1 + s0[:, None] * p * p  # (24, 3, N): sum w (p_j - p_k)_b^2
+        for target, weight in ((d, self.w_pos), (c, np.ones((JOINT_COUNT, n)))):
+            spread = np.einsum("jaan->jan", self._levers(weight))  # (24, 3, N): sum w (p_j - p_k)_b^2
             # the lever of a rotation about axis a: the spread along the two other axes
             target[:-3] = (spread.sum(1, keepdims=True) - spread).reshape(-1, n)
         d[:-3] += np.repeat(self.w_rot, 3, axis=0)

@@ -14,7 +14,7 @@ from body.fits import ChairPoses
 from body.skeleton import axis_angle_to_matrix
 from core.conventions import QUATERNION_NORM_TOLERANCE
 from core.errors import InputError
-from core.files import load_npz
+from core.files import atomic_output, load_npz
 from core.rotations import quat_to_matrix
 
 ROTATION_KEYS = ("rotation", "quaternion", "rotvec")
@@ -173,3 +173,19 @@ def load_chair_mesh(path, *, samples: int = MESH_SAMPLES, seed: int = MESH_SEED)
         raise InputError(f"{path}: the chair is {extent:.1f} units across: chair meshes are in metres "
                          "(is this one in millimetres or centimetres?)")
     return points
+
+
+def save_chair_poses(poses: ChairPoses, path: str | Path) -> None:
+    """Write per-frame chair poses as the .npz that ``load_chair_poses`` reads (rotation matrices;
+    atomically: a temporary file, then a rename)."""
+    with atomic_output(path, "wb") as handle:
+        np.savez(handle, time=poses.time, rotation=poses.rotation, translation=poses.translation, valid=poses.valid)
+
+
+def save_chair_points(points: np.ndarray, path: str | Path) -> None:
+    """Write chair surface points (P, 3) m as a point-cloud .ply that ``load_chair_mesh`` reads."""
+    import open3d as o3d
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+    if not o3d.io.write_point_cloud(str(path), cloud):
+        raise OSError(f"cannot write {path}")

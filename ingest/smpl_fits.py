@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.files import finite_floats, load_npz
+from core.files import atomic_output, finite_floats, load_npz
 from core.errors import InputError, UsageError
 from body.fits import KinectFits
 from body.motion import GENDERS, SMPL_POSE_DIM, SMPLH_POSE_DIM
@@ -228,3 +228,11 @@ def load_fit_npz(path: str | Path) -> KinectFits:
     source = tuple(f"{path}#{i}" if ok else "" for i, ok in enumerate(valid))
     return KinectFits(time=time, poses=poses, trans=trans, betas=betas, valid=valid, source=source,
                       gender=gender, origin=str(path))
+
+
+def save_fit_npz(fits: KinectFits, path: str | Path) -> None:
+    """Write ``fits`` as the flat npz that ``load_fit_npz`` reads (atomically: a temporary file, then a
+    rename). Invalid frames keep their values, marked by ``valid``."""
+    with atomic_output(path, "wb") as handle:
+        np.savez(handle, poses=fits.poses, trans=fits.trans, betas=fits.betas, time=fits.time, valid=fits.valid,
+                 gender=np.array(fits.gender))

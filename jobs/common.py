@@ -18,6 +18,17 @@ def key_values(pairs: list[str], option: str) -> dict[str, str]:
     return out
 
 
+def key_floats(pairs: list[str], option: str, what: str = "a number") -> dict[str, float]:
+    """Repeated KEY=NUMBER option values as a dict of floats; UsageError naming ``option`` and the key."""
+    out = {}
+    for key, value in key_values(pairs, option).items():
+        try:
+            out[key] = float(value)
+        except ValueError:
+            raise UsageError(f"{option} {key} takes {what}, not {value!r}") from None
+    return out
+
+
 def is_session(path: Path) -> bool:
     """Whether ``path`` starts like an MCAP session file."""
     try:

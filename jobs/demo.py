@@ -20,9 +20,6 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
-import open3d as o3d
-
 from body.motion import load_motion, save_motion
 from core.samples import Sample
 from devices.captures import read_capture
@@ -31,6 +28,8 @@ from devices.registry import KINDS
 from devices.replay import open_pty_replay, replay_udp
 from devices.transports import free_udp_port
 from fusion import metrics
+from ingest.chairs import save_chair_points, save_chair_poses
+from ingest.smpl_fits import save_fit_npz
 from jobs.fuse import run_fuse
 from jobs.record import record_session
 from sim.capture import imu_in_scene, interpolate_motion, simulate_capture, sitting_motion
@@ -109,15 +108,9 @@ def write_demo_capture(folder: Path, duration_s: float = FUSE_DEMO_S, seed: int 
     folder.mkdir(parents=True, exist_ok=True)
     capture = simulate_capture(sitting_motion(duration_s, 60.0, seed=seed), seed=seed)
     save_motion(capture.imu, folder / "inertial.npz")
-    fits = capture.fits
-    np.savez(folder / "kinect_fits.npz", poses=fits.poses, trans=fits.trans, betas=fits.betas, time=fits.time,
-             valid=fits.valid)
-    poses = capture.chair_poses
-    np.savez(folder / "chair_poses.npz", time=poses.time, rotation=poses.rotation, translation=poses.translation,
-             valid=poses.valid)
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(capture.chair_mesh_points))
-    if not o3d.io.write_point_cloud(str(folder / "chair.ply"), cloud):
-        raise OSError(f"cannot write {folder / 'chair.ply'}")
+    save_fit_npz(capture.fits, folder / "kinect_fits.npz")
+    save_chair_poses(capture.chair_poses, folder / "chair_poses.npz")
+    save_chair_points(capture.chair_mesh_points, folder / "chair.ply")
     return capture
 
 

@@ -25,7 +25,7 @@ from ingest.motion_files import motion_from_session, read_motion
 from ingest.motion_files import skeleton_spec as parse_spec
 from ingest.session_format import jsonable
 from ingest.smpl_fits import load_fits
-from jobs.common import key_values
+from jobs.common import key_floats
 from jobs.fuse_plots import write_plots
 
 
@@ -117,12 +117,7 @@ def write_report_plots(result, imu, fits, report_path: Path) -> list[str]:
 
 
 def run(args) -> int:
-    weights = {}
-    for name, value in key_values(args.weight, "--weight").items():
-        try:
-            weights[name] = float(value)
-        except ValueError:
-            raise UsageError(f"--weight {name} takes a number, not {value!r}") from None
+    weights = key_floats(args.weight, "--weight")
     summary = run_fuse(args.imu, args.fits, args.out, args.report, chair=args.chair, chair_poses=args.chair_poses,
                        online=args.online, offset_s=args.offset, skeleton=args.skeleton, fps=args.fps,
                        lag_s=args.lag, plots=not args.no_plots, yaw_only=not args.full_rotation, weights=weights)

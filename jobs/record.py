@@ -23,7 +23,7 @@ from core.errors import SessionWriteError, UsageError
 from core.version import tool_version
 from ingest.recorder import Recorder, parse_device_specs
 from ingest.session import SessionWriter, open_session, summarize
-from jobs.common import key_values
+from jobs.common import key_floats, key_values
 
 
 
@@ -96,12 +96,7 @@ def record_session(spec_texts: Sequence[str], out: Path, *, duration_s: float | 
 def run(args) -> int:
     if args.duration is not None and args.duration <= 0:
         raise UsageError("--duration must be positive")
-    body = {}
-    for key, value in key_values(args.body, "--body").items():
-        try:
-            body[key] = float(value)
-        except ValueError:
-            raise UsageError(f"--body {key} must be a number in metres, not {value!r}") from None
+    body = key_floats(args.body, "--body", "a number in metres")
     report = record_session(args.spec, args.out, duration_s=args.duration, subject=args.subject,
                             meta=key_values(args.meta, "--meta"), body=body, chair=args.chair,
                             on_status=lambda line: print(line, file=sys.stderr, flush=True))

@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 from core.errors import InputError
 from body.fits import ChairPoses
 from fusion.chair import CHAIR_CONTACT_JOINTS, average_chair_pose, chair_contacts
-from ingest.chairs import load_chair_mesh, load_chair_poses
+from ingest.chairs import load_chair_mesh, load_chair_poses, save_chair_points, save_chair_poses
 from body.skeleton import JOINT_INDEX
 
 TRUE_ROTVEC = np.array([0.1, -0.2, 1.3])
@@ -213,3 +213,20 @@ def test_empty_missing_or_millimetre_meshes_raise_input_error(tmp_path):
         load_chair_mesh(tmp_path / "absent.ply")
     with pytest.raises(InputError, match="metres"):
         load_chair_mesh(box_mesh(tmp_path, scale=1000.0))
+
+
+def test_saved_chair_poses_and_points_read_back(tmp_path):
+    rng = np.random.default_rng(5)
+    f = 5
+    rotation = Rotation.from_rotvec(rng.normal(0, 0.5, (f, 3))).as_matrix()
+    valid = np.array([True, False, True, True, True])
+    rotation[~valid] = np.eye(3)
+    poses = ChairPoses(time=np.arange(f) / 30.0, rotation=rotation, translation=rng.normal(0, 1, (f, 3)), valid=valid)
+    save_chair_poses(poses, tmp_path / "poses.npz")
+    back = load_chair_poses(tmp_path / "poses.npz")
+    np.testing.assert_allclose(back.rotation, poses.rotation, atol=1e-12)
+    np.testing.assert_array_equal(back.translation[valid], poses.translation[valid])
+    np.testing.assert_array_equal(back.valid, valid)
+    points = rng.uniform(-0.4, 0.4, (50, 3))
+    save_chair_points(points, tmp_path / "chair.ply")
+    np.testing.assert_allclose(load_chair_mesh(tmp_path / "chair.ply"), points, atol=1e-12)

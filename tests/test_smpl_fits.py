@@ -12,7 +12,7 @@ import pytest
 from core.errors import InputError, UsageError
 from body.skeleton import JOINT_INDEX, skeleton_from_height
 from body.fits import KinectFits
-from ingest.smpl_fits import frame_time, load_fits
+from ingest.smpl_fits import frame_time, load_fits, save_fit_npz
 
 
 def write_fit(seq: Path, name: str, pose, trans, betas, fit: str = "fit02", extra=None) -> Path:
@@ -181,3 +181,16 @@ def test_kinect_fits_from_an_smpl_npz_round_trip_through_motion(tmp_path):
     assert isinstance(fits, KinectFits)
     motion = fits.to_motion()
     assert np.allclose(motion.poses, poses) and motion.mocap_framerate == pytest.approx(30.0)
+
+
+def test_saved_fit_npz_reads_back_with_its_invalid_frames_and_gender(tmp_path):
+    rng = np.random.default_rng(4)
+    t = 6
+    valid = np.array([True, True, False, True, False, True])
+    fits = KinectFits(time=np.arange(t) / 30.0, poses=rng.normal(0, 0.3, (t, 72)), trans=rng.normal(0, 1, (t, 3)),
+                      betas=rng.normal(0, 1, (t, 10)), valid=valid, source=("",) * t, gender="female")
+    save_fit_npz(fits, tmp_path / "fits.npz")
+    back = load_fits(tmp_path / "fits.npz")
+    for key in ("time", "poses", "trans", "betas", "valid"):
+        np.testing.assert_array_equal(getattr(back, key), getattr(fits, key))
+    assert back.gender == "female"
