@@ -66,6 +66,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from body.motion import Motion
+from body.sampling import sample_quaternions, sampling
+from body.skeleton import MVN_TO_SMPL, REST_TO_WORLD, forward_kinematics, local_from_global
 from core.conventions import MVN_PARENTS, MVN_SEGMENTS, SMPL_JOINTS, SMPL_PARENTS
 from core.errors import InputError, UsageError
 from core.rotations import (
@@ -79,9 +82,6 @@ from core.rotations import (
     quat_to_matrix,
     quat_valid,
 )
-from body.motion import Motion
-from body.sampling import sample_quaternions, sampling
-from body.skeleton import MVN_TO_SMPL, REST_TO_WORLD, forward_kinematics, local_from_global
 
 POSES = ("npose", "tpose")
 # Device kinds whose orientation has no shared magnetic north (yaw from gyro integration only), so

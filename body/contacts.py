@@ -21,9 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from body.skeleton import JOINT_INDEX, REST_TO_WORLD, Skeleton
 from core.conventions import FOOT_CONTACTS
 from core.errors import UsageError
-from body.skeleton import JOINT_INDEX, REST_TO_WORLD, Skeleton
 
 # SMPL joints standing in for the heel and toe of each foot, in FOOT_CONTACTS order.
 CONTACT_JOINTS = tuple(JOINT_INDEX[name] for name in ("left_ankle", "left_foot", "right_ankle", "right_foot"))

@@ -25,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-from core.files import atomic_output, finite_floats, load_npz
+from body.sampling import sample_cubic, sample_linear, sample_nearest, sample_quaternions, sampling
 from core.conventions import FOOT_CONTACTS
 from core.errors import InputError, UsageError
+from core.files import atomic_output, finite_floats, load_npz
 from core.rotations import quat_from_axis_angle, quat_multiply, quat_to_axis_angle
-from body.sampling import sample_cubic, sample_linear, sample_nearest, sample_quaternions, sampling
 
 MOTION_FORMAT = "couch-mocap motion 1"
 SMPL_POSE_DIM = 72

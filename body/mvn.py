@@ -81,6 +81,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from body.rig import Bvh, BvhJoint
 from core.conventions import CM, FRAME_TO_WORLD, SMPL_JOINTS
 from core.rotations import (
     quat_conjugate,
@@ -88,7 +89,6 @@ from core.rotations import (
     quat_normalize,
     quat_to_matrix,
 )
-from body.rig import Bvh, BvhJoint
 
 # ---- joint angles ------------------------------------------------------------------------------
 # Rows: joint axes in Xsens segment axes. ISB joint coordinates: x forward, y up, z right.

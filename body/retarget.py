@@ -46,10 +46,8 @@ from typing import Mapping
 
 import numpy as np
 
-from core.conventions import CM, FRAME_TO_WORLD, SMPL_JOINTS, SMPL_PARENTS
-from core.errors import InputError, UsageError
-from core.rotations import matrix_to_quat, quat_to_axis_angle
 from body.motion import Motion
+from body.rig import Bvh, BvhJoint
 from body.skeleton import (
     JOINT_INDEX,
     REST_TO_WORLD,
@@ -61,7 +59,9 @@ from body.skeleton import (
     skeleton_from_height,
     smpl_rotations_from_mvn,
 )
-from body.rig import Bvh, BvhJoint
+from core.conventions import CM, FRAME_TO_WORLD, SMPL_JOINTS, SMPL_PARENTS
+from core.errors import InputError, UsageError
+from core.rotations import matrix_to_quat, quat_to_axis_angle
 
 # ---- joint-name maps ------------------------------------------------------------------------------
 # Xsens MVN's BVH export (shared/data/real/xsens_upperbody_take.bvh, body.mvn.MVN_BVH_RIG):

@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from core.files import load_npz
+from body.skeleton import JOINT_INDEX, Skeleton, offsets_from_joints
 from core.conventions import SMPL_PARENTS
 from core.errors import InputError, UsageError
-from body.skeleton import JOINT_INDEX, Skeleton, offsets_from_joints
+from core.files import load_npz
 
 # (module, name) pairs a model pickle may load. numpy moved its core to numpy._core in 2.0; pickles
 # written by numpy 1.x name numpy.core, so both spellings are listed.

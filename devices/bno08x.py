@@ -27,12 +27,12 @@ from typing import Any
 
 import numpy as np
 
+from core.body_motion import BodyMotion
 from core.conventions import DEG, FRAME_TO_WORLD, NS_PER_S, STANDARD_GRAVITY
 from core.errors import UsageError
 from core.rotations import matrix_to_quat, quat_from_zyx_euler, quat_multiply, quat_to_euler
 from core.samples import DeviceMessage, Sample
 from devices.base import Decoded, DecoderBase, FixedFrameScanner, SequenceTracker
-from core.body_motion import BodyMotion
 
 KIND = "bno08x-rvc"
 DEFAULT_BAUD = 115200  # UART-RVC runs at 115200 8N1 (datasheet 1.3.5)

@@ -79,13 +79,13 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from core.body_motion import BodyMotion
 from core.conventions import DEG, NS_PER_S, STANDARD_GRAVITY
 from core.errors import UsageError
 from core.rotations import quat_valid
 from core.samples import DeviceMessage, Sample
 from devices.ahrs import AhrsSettings, OrientationFilter
 from devices.base import Decoded, DecoderBase, ReplyTimeout, SequenceTracker
-from core.body_motion import BodyMotion
 
 KIND = "joycon"
 NINTENDO_VENDOR_ID = 0x057E

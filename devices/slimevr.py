@@ -58,12 +58,12 @@ from typing import Any, Callable
 
 import numpy as np
 
+from core.body_motion import BodyMotion
 from core.conventions import FRAME_TO_WORLD, QUATERNION_NORM_TOLERANCE, STANDARD_GRAVITY
 from core.errors import UsageError
 from core.rotations import matrix_to_quat, quat_conjugate, quat_multiply, quat_rotate
 from core.samples import DeviceMessage, Sample
 from devices.base import Decoded, DecoderBase, SequenceTracker
-from core.body_motion import BodyMotion
 
 KIND = "slimevr"
 DEFAULT_PORT = 6969  # SlimeVR-Server trackers port

@@ -35,13 +35,13 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from core.body_motion import BodyMotion
 from core.conventions import DEG, FRAME_TO_WORLD, NS_PER_S, STANDARD_GRAVITY
 from core.errors import UsageError
 from core.rotations import matrix_to_quat, quat_from_zyx_euler, quat_multiply, quat_to_euler, quat_valid
 from core.samples import DeviceMessage, Sample
 from devices.ahrs import OrientationFilter
 from devices.base import Decoded, DecoderBase, FixedFrameScanner, SequenceTracker
-from core.body_motion import BodyMotion
 
 KIND = "witmotion"
 DEFAULT_BAUD = 9600  # bare boards (WT901 datasheet default); enclosed / USB units ship at 115200

@@ -13,14 +13,14 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from body.fits import ChairPoses
+from body.skeleton import JOINT_COUNT, JOINT_INDEX, axis_angle_to_matrix
 from core.errors import InputError, UsageError
 from core.rotations import (
     matrix_to_quat,
     quat_to_axis_angle,
     quat_to_euler,
 )
-from body.fits import ChairPoses
-from body.skeleton import JOINT_COUNT, JOINT_INDEX, axis_angle_to_matrix
 
 # Inliers of the averaged pose: within INLIER_MEDIANS median residuals (a chi-3 residual's 99th
 # percentile is 2.2 medians), but never stricter than the floors (noise-free fits have median 0).

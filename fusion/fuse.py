@@ -21,17 +21,16 @@ from typing import Callable
 
 import numpy as np
 
-from core.errors import InputError, UsageError
-from fusion import merge as merging
-from body.sampling import sample_linear, sample_rotations, sampling
-from fusion.align import RigidTransform, estimate_drift, estimate_rigid, yaw_matrix
 from body.contacts import contact_points, detect_contacts
 from body.motion import Motion, smplh_to_smpl
-from core.conventions import SMPL_JOINTS
+from body.sampling import sample_linear, sample_rotations, sampling
 from body.skeleton import JOINT_COUNT, Skeleton, forward_kinematics, local_from_global, pose_to_matrices
 from body.so3 import CHUNK_FRAMES, matrices_to_axis_angle
-from fusion.solve import (FixedLagSmoother, Problem, SmoothingWeights, SolverSettings, contact_targets,
-                          solve_offline)
+from core.conventions import SMPL_JOINTS
+from core.errors import InputError, UsageError
+from fusion import merge as merging
+from fusion.align import RigidTransform, estimate_drift, estimate_rigid, yaw_matrix
+from fusion.solve import FixedLagSmoother, Problem, SmoothingWeights, SolverSettings, contact_targets, solve_offline
 from fusion.sync import TimeSync, estimate_time_sync, user_time_sync
 
 ALIGNMENT_MAX_FRAMES = 3000  # frames fed to the global rigid fit: plenty for 4 degrees of freedom
@@ -178,8 +177,8 @@ def fuse(imu: Motion, fits, options: FuseOptions = FuseOptions(), *, skeleton: S
     skeleton_from_motion). chair_poses: body.fits.ChairPoses; chair_points: (P, 3) chair surface
     points in the chair's mesh frame (in the scene frame when no poses are given).
     progress(done, total) is called as frames are smoothed."""
-    from fusion import metrics
     from body.retarget import skeleton_from_motion
+    from fusion import metrics
 
     started = _time.perf_counter()
     timings: dict = {}

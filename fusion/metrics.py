@@ -13,10 +13,11 @@ contact frame has nothing to measure and returns nan (documented fallback, not a
 from __future__ import annotations
 
 import numpy as np
-from core.conventions import CM, DEG
-from core.errors import InputError, UsageError
+
 from body import so3
 from body.contacts import contact_points
+from core.conventions import CM, DEG
+from core.errors import InputError, UsageError
 
 JOINTS = 24
 POSE_DIM = 3 * JOINTS

@@ -37,12 +37,17 @@ from typing import Callable
 
 import numpy as np
 
-from core.conventions import FOOT_CONTACTS, SMPL_PARENTS
-from core.errors import UsageError
 from body.contacts import CONTACT_JOINTS
 from body.skeleton import JOINT_COUNT, fk_component_major
-from body.so3 import (cross as _cross, inv3_sym as _inv3_sym, matmul as _matmul, matvec as _matvec, so3_exp,
-                        so3_log, tmatmul as _tmatmul, tmatvec as _tmatvec)
+from body.so3 import cross as _cross
+from body.so3 import inv3_sym as _inv3_sym
+from body.so3 import matmul as _matmul
+from body.so3 import matvec as _matvec
+from body.so3 import so3_exp, so3_log
+from body.so3 import tmatmul as _tmatmul
+from body.so3 import tmatvec as _tmatvec
+from core.conventions import FOOT_CONTACTS, SMPL_PARENTS
+from core.errors import UsageError
 
 PARENTS = SMPL_PARENTS
 FOOT_JOINTS = tuple(CONTACT_JOINTS)  # heel = ankle, toe = foot joint, in FOOT_CONTACTS order

@@ -43,8 +43,8 @@ from itertools import pairwise
 import numpy as np
 from scipy import fft as sfft
 
-from core.errors import InputError, UsageError
 from body.skeleton import JOINT_INDEX
+from core.errors import InputError, UsageError
 
 # Joints that both systems see well and that move in most takes: the trunk, the hips and knees
 # (sitting down, standing up), the shoulders and elbows (reaching for the armrests). Wrists, hands,

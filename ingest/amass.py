@@ -34,10 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
-from core.errors import InputError
-from core.files import finite_floats
 from body.motion import GENDERS, SMPL_POSE_DIM, SMPLH_POSE_DIM, Motion, smplh_to_smpl
 from body.skeleton import Skeleton, forward_kinematics, skeleton_from_height
+from core.errors import InputError
+from core.files import finite_floats
 
 SMPLX_POSE_DIM = 165
 BODY_DIM = 66  # root + 21 body joints, the part all three models share

@@ -13,11 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
-from core.files import atomic_output
-from core.conventions import SMPL_JOINTS
-from core.rotations import matrix_to_quat, quat_canonical
 from body.motion import Motion
 from body.skeleton import Skeleton, forward_kinematics
+from core.conventions import SMPL_JOINTS
+from core.files import atomic_output
+from core.rotations import matrix_to_quat, quat_canonical
 
 POSITION_AXES = ("x", "y", "z")
 QUATERNION_FIELDS = ("qw", "qx", "qy", "qz")

@@ -31,10 +31,10 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from core.errors import InputError, UsageError
 from body.motion import REQUIRED_KEYS as MOTION_KEYS
 from body.motion import Motion, load_motion, save_motion
 from body.retarget import PRESET_MAPS, resolve_joint_map
+from core.errors import InputError, UsageError
 
 MOTION_OUTPUTS = (".npz", ".bvh", ".csv")
 MTMANAGER_SUFFIXES = (".txt", ".csv")

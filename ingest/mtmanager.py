@@ -35,8 +35,8 @@ from typing import Mapping
 import numpy as np
 
 from core.conventions import DEG, NS_PER_S, QUATERNION_NORM_TOLERANCE
-from core.files import atomic_output
 from core.errors import InputError, UsageError
+from core.files import atomic_output
 from core.rotations import matrix_to_quat, quat_from_euler
 from core.samples import Sample
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from body.motion import Motion
 from body.mvn import (
     BVH_FROM_MVNX,
     METRES_TO_BVH_UNITS,
@@ -18,7 +19,6 @@ from body.mvn import (
     MvnBvhPose,
     joint_angles_from_orientations,
 )
-from body.motion import Motion
 from body.retarget import motion_from_mvn_segments
 from body.rig import Bvh, BvhJoint
 from body.skeleton import Skeleton, skeleton_from_mvn_points

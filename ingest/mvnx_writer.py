@@ -58,9 +58,9 @@ from xml.sax.saxutils import escape, quoteattr
 
 import numpy as np
 
-from core.files import atomic_output
 from core.conventions import MVN_PARENTS, MVN_SEGMENTS, NS_PER_S
 from core.errors import UsageError
+from core.files import atomic_output
 from core.samples import Sample
 from devices.mvn import FINGER_NAMES, JOINT_OF_SEGMENT, PROP_NAMES
 from devices.mvn import KIND as MVN_KIND

@@ -64,13 +64,24 @@ from mcap.exceptions import UnsupportedCompressionError
 from mcap.writer import LIBRARY_IDENTIFIER, Writer
 
 from core.errors import SessionWriteError, UsageError
-from core.version import tool_version
 from core.samples import Sample
+from core.version import tool_version
 from ingest.session_format import (
-    _COMPRESSION, CLOCK_SCHEMA, EVENT_SCHEMA, FORMAT, FORMAT_VERSION, PROFILE, RAW_ENCODING, RAW_SCHEMA_TEXT,
-    SAMPLE_ENCODING, SAMPLE_SCHEMA_TEXT, _dumps, encode_raw, encode_sample, jsonable,
+    _COMPRESSION,
+    CLOCK_SCHEMA,
+    EVENT_SCHEMA,
+    FORMAT,
+    FORMAT_VERSION,
+    PROFILE,
+    RAW_ENCODING,
+    RAW_SCHEMA_TEXT,
+    SAMPLE_ENCODING,
+    SAMPLE_SCHEMA_TEXT,
+    _dumps,
+    encode_raw,
+    encode_sample,
+    jsonable,
 )
-
 
 # ---------------------------------------------------------------------------------------------
 # Writing
@@ -348,7 +359,12 @@ class SessionWriter:
 
 # The session API in one place: the format's pure functions and the reader, next to the writer.
 from ingest.session_format import (  # noqa: E402
-    MCAP_MAGIC, SAMPLE_HEADER, decode_raw, decode_sample, device_message_json, link_event_json,
+    MCAP_MAGIC,
+    SAMPLE_HEADER,
+    decode_raw,
+    decode_sample,
+    device_message_json,
+    link_event_json,
 )
 from ingest.session_reader import DeviceEntry, RawRecord, Session, check_session, open_session, summarize  # noqa: E402
 

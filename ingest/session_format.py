@@ -16,7 +16,6 @@ from mcap.writer import CompressionType
 from core.errors import InputError, UsageError
 from core.samples import DeviceMessage, LinkEvent, Sample
 
-
 FORMAT = "couch-session"
 FORMAT_VERSION = 1
 PROFILE = "couch"

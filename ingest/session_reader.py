@@ -30,7 +30,6 @@ from core.errors import InputError, UsageError
 from core.samples import Sample
 from ingest.session_format import MCAP_MAGIC, SAMPLE_HEADER, STREAMS, decode_raw, decode_sample
 
-
 # ---------------------------------------------------------------------------------------------
 # Reading
 

@@ -28,11 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
-from core.files import atomic_output, finite_floats, load_npz
-from core.errors import InputError, UsageError
 from body.fits import KinectFits
 from body.motion import GENDERS, SMPL_POSE_DIM, SMPLH_POSE_DIM
 from body.smpl_model import restricted_load
+from core.errors import InputError, UsageError
+from core.files import atomic_output, finite_floats, load_npz
 
 FRAME_FOLDER = re.compile(r"^t(\d+)\.(\d{3})$")  # t<seconds>.<milliseconds>, BEHAVE's frame names
 FIT_FOLDER = re.compile(r"^fit(\d+)$")

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
+from body.contacts import contact_points
 from core.conventions import FOOT_CONTACTS
 from core.files import atomic_output
-from body.contacts import contact_points
 
 
 def _figure(rows: int = 1, cols: int = 1, height: float = 3.2):

@@ -25,8 +25,6 @@ from ingest.recorder import Recorder, parse_device_specs
 from ingest.session import SessionWriter, open_session, summarize
 from jobs.common import key_floats, key_values
 
-
-
 CHAIR_MESHES = (".ply", ".obj", ".stl", ".off")  # a --chair ending so names a mesh file, else a chair name
 
 

@@ -34,17 +34,24 @@ from pathlib import Path
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
-from core.conventions import CM, DEG, FOOT_CONTACTS
-from core.errors import InputError, UsageError
-from core.rotations import matrix_to_quat, quat_from_axis_angle, quat_to_axis_angle
-from body.fits import ChairPoses, KinectFits
 from body.contacts import motion_contacts, planted_heights
+from body.fits import ChairPoses, KinectFits
 from body.motion import Motion
 from body.sampling import sample_cubic, sample_quaternions, sampling
 from body.skeleton import (
-    JOINT_COUNT, JOINT_INDEX, REST_TO_WORLD, Skeleton, axis_angle_to_matrix, forward_kinematics,
-    local_from_global, pose_to_matrices, skeleton_from_height,
+    JOINT_COUNT,
+    JOINT_INDEX,
+    REST_TO_WORLD,
+    Skeleton,
+    axis_angle_to_matrix,
+    forward_kinematics,
+    local_from_global,
+    pose_to_matrices,
+    skeleton_from_height,
 )
+from core.conventions import CM, DEG, FOOT_CONTACTS
+from core.errors import InputError, UsageError
+from core.rotations import matrix_to_quat, quat_from_axis_angle, quat_to_axis_angle
 from ingest.motion_files import read_motion
 from ingest.mvnx import load_mvnx
 from ingest.mvnx_motion import contacts_from_mvnx, skeleton_from_mvnx

@@ -1,9 +1,8 @@
 """Shared test fixtures: the real recordings in ../shared/data/real, when present."""
 from __future__ import annotations
 
-from pathlib import Path
-
 import os
+from pathlib import Path
 
 import pytest
 from hypothesis import settings

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from core.conventions import DEG, NS_PER_S, STANDARD_GRAVITY
-from core.rotations import quat_angle_between, quat_rotate, quat_conjugate, quat_to_euler
+from core.rotations import quat_angle_between, quat_conjugate, quat_rotate, quat_to_euler
 from devices.ahrs import MAX_PERIOD_S, AhrsSettings, OrientationFilter
 from sim.segment_motion import generate_motion
 

@@ -13,12 +13,12 @@ import pytest
 import scipy.sparse
 
 import cli
-from core.conventions import SMPL_JOINTS, SMPL_PARENTS
-from core.errors import InputError
-from core.rotations import matrix_to_quat, quat_to_axis_angle
 from body.motion import load_motion
 from body.mvn import MVN_BVH_RIG
 from body.skeleton import REST_TO_WORLD, skeleton_from_height
+from core.conventions import SMPL_JOINTS, SMPL_PARENTS
+from core.errors import InputError
+from core.rotations import matrix_to_quat, quat_to_axis_angle
 from ingest.amass import load_amass
 from ingest.bvh import read_bvh
 from ingest.motion_files import input_kind

@@ -12,6 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from body.rig import Bvh, BvhJoint, convert_up_axis, scale_bvh
 from core.conventions import FRAME_TO_WORLD, MVN_SEGMENTS
 from core.errors import InputError, UsageError
 from core.rotations import (
@@ -20,7 +21,6 @@ from core.rotations import (
     quat_from_euler,
     quat_to_matrix,
 )
-from body.rig import Bvh, BvhJoint, convert_up_axis, scale_bvh
 from ingest.bvh import format_bvh, parse_bvh, read_bvh, write_bvh
 
 REAL_BVH = "xsens_upperbody_take.bvh"

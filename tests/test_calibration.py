@@ -12,19 +12,6 @@ import math
 import numpy as np
 import pytest
 
-from core.conventions import NS_PER_S, SMPL_JOINTS
-from core.errors import InputError, UsageError
-from core.rotations import (
-    quat_angle_between,
-    quat_conjugate,
-    quat_from_axis_angle,
-    quat_from_euler,
-    quat_multiply,
-    quat_normalize,
-)
-from core.samples import Sample
-from sim.segment_motion import generate_motion
-from jobs.calibrate import calibrate_session
 from body.calibration import (
     Calibration,
     TrackerWindow,
@@ -39,9 +26,22 @@ from body.calibration import (
     yaw_quat,
 )
 from body.skeleton import REST_TO_WORLD, forward_kinematics, skeleton_from_height
+from core.conventions import NS_PER_S, SMPL_JOINTS
+from core.errors import InputError, UsageError
+from core.rotations import (
+    quat_angle_between,
+    quat_conjugate,
+    quat_from_axis_angle,
+    quat_from_euler,
+    quat_multiply,
+    quat_normalize,
+)
+from core.samples import Sample
 from ingest.session import SessionWriter
 from ingest.session_edit import add_session_metadata
 from ingest.session_reader import open_session
+from jobs.calibrate import calibrate_session
+from sim.segment_motion import generate_motion
 
 RATE_HZ = 60.0
 STILL_S = 1.0
@@ -171,8 +171,8 @@ def test_two_trackers_on_one_segment_are_refused():
 
 def test_pose_joint_positions_put_hands_below_shoulders_in_npose_and_beside_them_in_tpose():
     skel = skeleton_from_height(1.75)
-    from core.rotations import quat_to_matrix
     from body.skeleton import local_from_global
+    from core.rotations import quat_to_matrix
     for pose in ("npose", "tpose"):
         local = local_from_global(quat_to_matrix(smpl_pose_rotations(pose)))
         p = forward_kinematics(skel, local).positions
@@ -381,8 +381,8 @@ def test_the_calibrate_job_stores_the_calibration_and_prints_its_summary(tmp_pat
 def _tracked_rotation_errors_deg(motion, truth_segments, rows=None):
     """Max angle (deg) per tracked segment between the Motion's global joint rotation and the truth's
     segment orientation times REST_TO_WORLD (the rest convention)."""
-    from core.rotations import matrix_to_quat
     from body.skeleton import MVN_TO_SMPL, Skeleton
+    from core.rotations import matrix_to_quat
 
     glob = matrix_to_quat(forward_kinematics(Skeleton(np.zeros((24, 3))), motion.poses).rotations)
     r2w = matrix_to_quat(REST_TO_WORLD)
@@ -398,10 +398,10 @@ def _tracked_rotation_errors_deg(motion, truth_segments, rows=None):
 
 
 def test_shipped_tracker_streams_in_a_session_become_a_motion_through_the_stored_calibration(tmp_path):
-    from sim.segment_motion import generate_motion
     from body.calibration import TrackerCalibration
     from body.motion import load_motion
     from jobs.convert import convert_file
+    from sim.segment_motion import generate_motion
     from tests.test_convert import record_streams
 
     trackers = (("xbus", "Pelvis"), ("witmotion", "RightForeArm"), ("bno08x-rvc", "LeftLowerLeg"))

@@ -8,15 +8,22 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from body.contacts import CONTACT_JOINTS, planted_heights
+from body.skeleton import forward_kinematics, skeleton_from_height
 from core.conventions import FOOT_CONTACTS
 from core.errors import InputError, UsageError
-from sim.capture import (
-    Chair, InertialDefects, KinectDefects, chair_points, imu_in_scene, interpolate_motion, real_take,
-    simulate_capture, sitting_motion,
-)
-from body.contacts import CONTACT_JOINTS, planted_heights
 from fusion.metrics import contact_runs, foot_skating_cm, joint_angle_error_deg, mean_jerk
-from body.skeleton import forward_kinematics, skeleton_from_height
+from sim.capture import (
+    Chair,
+    InertialDefects,
+    KinectDefects,
+    chair_points,
+    imu_in_scene,
+    interpolate_motion,
+    real_take,
+    simulate_capture,
+    sitting_motion,
+)
 
 NO_IMU_DEFECTS = InertialDefects(noise_deg=0.0, calibration_error_deg=0.0, yaw_drift_deg_per_min=0.0,
                                  position_drift_cm_per_min=0.0, contact_flip_fraction=0.0)

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core.errors import InputError
 from body.fits import ChairPoses
+from body.skeleton import JOINT_INDEX
+from core.errors import InputError
 from fusion.chair import CHAIR_CONTACT_JOINTS, average_chair_pose, chair_contacts
 from ingest.chairs import load_chair_mesh, load_chair_poses, save_chair_points, save_chair_poses
-from body.skeleton import JOINT_INDEX
 
 TRUE_ROTVEC = np.array([0.1, -0.2, 1.3])
 TRUE_T = np.array([1.0, 2.0, 0.0])

@@ -6,17 +6,22 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from body.contacts import (
+    CONTACT_JOINTS,
+    ContactSettings,
+    detect_contacts,
+    horizontal_speed,
+    hysteresis,
+    motion_contacts,
+    planted_heights,
+)
+from body.motion import Motion
+from body.skeleton import JOINT_INDEX, skeleton_from_height
 from core.conventions import FOOT_CONTACTS
 from core.errors import InputError, UsageError
 from core.rotations import quat_rotate
-from sim.segment_motion import generate_motion
-from body.contacts import (
-    CONTACT_JOINTS, ContactSettings, detect_contacts, horizontal_speed, hysteresis,
-    motion_contacts, planted_heights,
-)
-from body.motion import Motion
 from ingest.mvnx_motion import contacts_from_mvnx
-from body.skeleton import JOINT_INDEX, skeleton_from_height
+from sim.segment_motion import generate_motion
 
 RATE_HZ = 120.0
 RIGHT_HEEL = FOOT_CONTACTS.index("right_heel")

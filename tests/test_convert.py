@@ -9,14 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from body.motion import Motion, load_motion, save_motion
+from body.skeleton import forward_kinematics, skeleton_from_height
 from core.conventions import SMPL_JOINTS
 from core.errors import InputError, UsageError
 from core.rotations import quat_to_matrix
-from body.motion import Motion, load_motion, save_motion
-from body.skeleton import forward_kinematics, skeleton_from_height
 from ingest.bvh import read_bvh
-from jobs.convert import convert_file
 from ingest.csv_export import csv_header
+from jobs.convert import convert_file
 
 
 def _motion(t=25, seed=1):
@@ -35,8 +35,8 @@ def motion_npz(tmp_path):
 
 
 def test_mvnx_to_motion_npz_joints_are_the_mvnx_joint_points_within_1cm(real_data, tmp_path):
-    from core.conventions import MVN_SEGMENTS
     from body.skeleton import MVN_TO_SMPL
+    from core.conventions import MVN_SEGMENTS
     from ingest.mvnx import load_mvnx
 
     src = real_data / "xsens_upperbody_take.mvnx"
@@ -225,9 +225,9 @@ def record_streams(path: Path, devices) -> Path:
     from core.samples import Sample
     from devices.decoding import decode_capture
     from devices.registry import KINDS
-    from sim.streams import stream_path
     from ingest.session import SessionWriter
     from ingest.session_format import device_message_json
+    from sim.streams import stream_path
     from tests.conftest import STREAMS
 
     with SessionWriter(path) as writer:
@@ -247,10 +247,10 @@ def record_streams(path: Path, devices) -> Path:
 
 
 def test_session_mvn_stream_becomes_a_motion_on_the_streams_own_skeleton(tmp_path):
-    from core.rotations import matrix_to_quat, quat_angle_between, quat_multiply
-    from sim.segment_motion import generate_motion
-    from devices.mvn import JOINT_OF_SEGMENT
     from body.skeleton import MVN_TO_SMPL, REST_TO_WORLD, Skeleton
+    from core.rotations import matrix_to_quat, quat_angle_between, quat_multiply
+    from devices.mvn import JOINT_OF_SEGMENT
+    from sim.segment_motion import generate_motion
 
     SEGMENT_OF_JOINT = {joint: segment for segment, joint in JOINT_OF_SEGMENT.items()}
     session = record_streams(tmp_path / "s.mcap", [("xsens-mvn", None), ("xbus", "Pelvis")])

@@ -6,9 +6,19 @@ import pytest
 
 from core.conventions import FRAME_TO_WORLD
 from core.rotations import (
-    matrix_to_quat, quat_angle_between, quat_canonical, quat_change_basis, quat_conjugate,
-    quat_from_axis_angle, quat_from_euler, quat_multiply, quat_rotate, quat_to_axis_angle,
-    quat_to_matrix, quat_to_world, quat_valid,
+    matrix_to_quat,
+    quat_angle_between,
+    quat_canonical,
+    quat_change_basis,
+    quat_conjugate,
+    quat_from_axis_angle,
+    quat_from_euler,
+    quat_multiply,
+    quat_rotate,
+    quat_to_axis_angle,
+    quat_to_matrix,
+    quat_to_world,
+    quat_valid,
 )
 from core.samples import Sample
 from devices.base import ErrorCounts, SequenceTracker

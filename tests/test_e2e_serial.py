@@ -13,8 +13,8 @@ from core.samples import LinkEvent, Sample
 from devices.driver import DeviceDriver
 from devices.registry import get_kind
 from devices.replay import open_pty_replay, pace_stream, replay_pty
-from sim.segment_motion import generate_motion
 from devices.transports import open_transport
+from sim.segment_motion import generate_motion
 
 SERIAL_KINDS = {"xbus": 400.0, "witmotion": 100.0, "bno08x-rvc": 100.0}  # kind -> native rate (Hz)
 SPEED = 4.0  # four times real time: 1 s of motion in 0.25 s

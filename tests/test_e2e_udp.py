@@ -177,9 +177,9 @@ def test_a_full_speed_replay_into_the_driver_loses_no_datagram():
     import time as _time
 
     from devices.captures import read_capture
-    from devices.transports import free_udp_port
     from devices.driver import DeviceDriver
     from devices.replay import replay_udp
+    from devices.transports import free_udp_port
     from tests.conftest import STREAMS
 
     port = free_udp_port()

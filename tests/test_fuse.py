@@ -6,14 +6,14 @@ import sys
 import numpy as np
 import pytest
 
-from core.errors import InputError
-from core.rotations import matrix_to_quat, quat_multiply, quat_from_axis_angle, quat_to_axis_angle
-from fusion.align import yaw_matrix
 from body.contacts import contact_points
-from fusion.fuse import FuseOptions, fuse
+from body.fits import KinectFits
 from body.motion import Motion, load_motion, save_motion
 from body.skeleton import REST_TO_WORLD, forward_kinematics, skeleton_from_height
-from body.fits import KinectFits
+from core.errors import InputError
+from core.rotations import matrix_to_quat, quat_from_axis_angle, quat_multiply, quat_to_axis_angle
+from fusion.align import yaw_matrix
+from fusion.fuse import FuseOptions, fuse
 from tests.conftest import ROOT
 
 SKELETON = skeleton_from_height(1.75)
@@ -224,9 +224,15 @@ def test_fuse_job_takes_a_recorded_session_as_its_inertial_input(tmp_path):
 
 
 def test_inputs_at_other_rates_fuse_at_the_inertial_rate_and_beat_both_inputs():
-    from sim.capture import InertialDefects, KinectDefects, imu_in_scene, interpolate_motion, simulate_capture
-    from sim.capture import sitting_motion
     from fusion import metrics
+    from sim.capture import (
+        InertialDefects,
+        KinectDefects,
+        imu_in_scene,
+        interpolate_motion,
+        simulate_capture,
+        sitting_motion,
+    )
 
     capture = simulate_capture(sitting_motion(30.0, 120.0, seed=3), InertialDefects(rate_hz=120.0),
                                KinectDefects(rate_hz=15.0), seed=3)

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from core.conventions import DEG, STANDARD_GRAVITY
-from core.rotations import quat_conjugate, quat_multiply, quat_rotate, quat_angle_between, quat_valid
+from core.rotations import quat_angle_between, quat_conjugate, quat_multiply, quat_rotate, quat_valid
 from core.samples import DeviceMessage, Sample
 from devices import joycon
 from sim.segment_motion import generate_motion

@@ -7,12 +7,18 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from body.contacts import CONTACT_JOINTS
 from core.conventions import FOOT_CONTACTS
 from core.errors import InputError, UsageError
-from body.contacts import CONTACT_JOINTS
 from fusion.metrics import (
-    contact_runs, deviation, foot_skating_cm, foot_slide_speed_cm_s, jitter_ratio, joint_angle_error_deg,
-    mean_jerk, mpjpe_cm,
+    contact_runs,
+    deviation,
+    foot_skating_cm,
+    foot_slide_speed_cm_s,
+    jitter_ratio,
+    joint_angle_error_deg,
+    mean_jerk,
+    mpjpe_cm,
 )
 
 LEFT_TOE = FOOT_CONTACTS.index("left_toe")

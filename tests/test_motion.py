@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core.errors import InputError, UsageError
 from body import motion as motion_module
 from body.motion import Motion, load_motion, save_motion, smpl_to_smplh, smplh_to_smpl
 from body.skeleton import forward_kinematics, skeleton_from_height
+from core.errors import InputError, UsageError
 
 
 def _motion(t=30, fps=60.0, dim=72, seed=0):

@@ -10,12 +10,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from core.conventions import MVN_SEGMENTS
+from core.conventions import MVN_PARENTS, MVN_SEGMENTS
 from core.errors import UsageError
 from core.rotations import quat_canonical, quat_multiply, quat_rotate
 from core.samples import DeviceMessage, Sample
 from devices import mvn
-from core.conventions import MVN_PARENTS
 from sim.segment_motion import generate_motion
 
 FUZZ = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -11,17 +11,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.conventions import FRAME_TO_WORLD, MVN_SEGMENTS
+from body.mvn import MVN_BVH_RIG
+from core.conventions import FRAME_TO_WORLD, MVN_PARENTS, MVN_SEGMENTS
 from core.rotations import (
     matrix_to_quat,
     quat_angle_between,
     quat_from_axis_angle,
     quat_multiply,
 )
-from core.conventions import MVN_PARENTS
-from sim.segment_motion import MVN_OFFSETS_M, generate_motion
-from body.mvn import MVN_BVH_RIG
-from ingest.mvnx_motion import joint_angles, mvnx_to_bvh
 from ingest.bvh import format_bvh, parse_bvh, read_bvh
 from ingest.mvnx import (
     MvnxFile,
@@ -33,6 +30,8 @@ from ingest.mvnx import (
     MvnxTake,
     load_mvnx,
 )
+from ingest.mvnx_motion import joint_angles, mvnx_to_bvh
+from sim.segment_motion import MVN_OFFSETS_M, generate_motion
 
 TAKE = "xsens_upperbody_take.mvnx"
 EXPORT = "xsens_upperbody_take.bvh"

@@ -17,15 +17,15 @@ from core.samples import Sample
 from devices import mvn
 from devices.decoding import decode_capture
 from devices.registry import KINDS
+from ingest.mvnx import NAMESPACE, load_mvnx
+from ingest.mvnx_writer import format_numbers, format_time_code, write_session_mvnx
+from ingest.session import SessionWriter, device_message_json, open_session
 from sim.segment_motion import (
     MVN_OFFSETS_M,
     MVN_PARENTS,
     STANDING_PELVIS_HEIGHT_M,
     generate_motion,
 )
-from ingest.mvnx import NAMESPACE, load_mvnx
-from ingest.mvnx_writer import format_numbers, format_time_code, write_session_mvnx
-from ingest.session import SessionWriter, device_message_json, open_session
 
 STREAM = Path(__file__).resolve().parent.parent / "data" / "streams" / "xsens-mvn.pcap"
 SESSION_START_UTC = "2024-03-05T10:20:30.456+00:00"

@@ -22,12 +22,12 @@ from devices.captures import read_capture
 from devices.decoding import decode_capture
 from devices.registry import KINDS
 from devices.replay import open_pty_replay, replay_udp
-from sim.segment_motion import generate_motion
-from sim.streams import stream_path
 from devices.transports import free_udp_port
-from jobs.record import record_session
 from ingest.session import open_session, summarize
 from ingest.session_replay import replay_session
+from jobs.record import record_session
+from sim.segment_motion import generate_motion
+from sim.streams import stream_path
 from tests.conftest import ROOT, STREAMS
 
 MVN_RATE_HZ = 60.0

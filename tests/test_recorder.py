@@ -13,9 +13,8 @@ import pytest
 from core.errors import SessionWriteError, UsageError
 from core.samples import Sample
 from devices import mvn
-from devices.transports import free_udp_port
 from devices.driver import DeviceDriver
-from sim.segment_motion import generate_motion
+from devices.transports import free_udp_port
 from ingest.recorder import (
     BoundedQueue,
     DeviceSpec,
@@ -24,6 +23,7 @@ from ingest.recorder import (
     parse_device_spec,
     parse_device_specs,
 )
+from sim.segment_motion import generate_motion
 from tests.test_e2e_serial import step_until
 
 MVN_RATE_HZ = 240.0  # MVN Analyze streams at up to 240 Hz

@@ -6,9 +6,6 @@ import json
 import numpy as np
 import pytest
 
-from core.conventions import SMPL_JOINTS
-from core.errors import InputError, UsageError
-from core.rotations import matrix_to_quat, quat_angle_between
 from body.motion import Motion
 from body.retarget import (
     CMU_BVH_MAP,
@@ -17,16 +14,19 @@ from body.retarget import (
     motion_to_smpl_bvh,
     skeleton_from_motion,
 )
+from body.rig import Bvh, BvhJoint
 from body.skeleton import (
     MVN_TO_SMPL,
     forward_kinematics,
     pose_to_matrices,
     skeleton_from_height,
 )
-from body.rig import Bvh, BvhJoint
+from core.conventions import SMPL_JOINTS
+from core.errors import InputError, UsageError
+from core.rotations import matrix_to_quat, quat_angle_between
+from ingest.bvh import format_bvh, parse_bvh, read_bvh
 from ingest.motion_files import load_joint_map
 from ingest.mvnx_motion import motion_from_mvnx
-from ingest.bvh import format_bvh, parse_bvh, read_bvh
 from tests.conftest import mvnx_joint_point
 
 J = {n: i for i, n in enumerate(SMPL_JOINTS)}
@@ -82,8 +82,8 @@ def test_motion_to_smpl_rig_bvh_text_and_back_is_lossless_to_1e4_rad(up, unit, o
 
 
 def test_upright_smpl_rest_pose_is_the_bvh_rest_pose_all_channels_zero_in_both_up_axes():
-    from core.rotations import quat_to_axis_angle
     from body.skeleton import REST_TO_WORLD
+    from core.rotations import quat_to_axis_angle
 
     sk = skeleton_from_height(1.7)
     poses = np.zeros((1, 72))

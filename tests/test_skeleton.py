@@ -9,8 +9,6 @@ import pytest
 import scipy.sparse
 from scipy.spatial.transform import Rotation
 
-from core.conventions import MVN_SEGMENTS, SMPL_JOINTS, SMPL_PARENTS
-from core.errors import InputError, UsageError
 from body.skeleton import (
     JOINT_INDEX,
     MVN_TO_SMPL,
@@ -25,6 +23,8 @@ from body.skeleton import (
     smpl_rotations_from_mvn,
 )
 from body.smpl_model import restricted_load, skeleton_from_smpl
+from core.conventions import MVN_SEGMENTS, SMPL_JOINTS, SMPL_PARENTS
+from core.errors import InputError, UsageError
 from ingest.mvnx_motion import skeleton_from_mvnx
 from tests.conftest import mvnx_joint_point
 
@@ -317,9 +317,9 @@ def test_model_files_missing_keys_or_truncated_are_input_errors(tmp_path):
 
 
 def test_mvnx_from_a_stream_without_palm_points_puts_the_hands_by_winters_proportions(tmp_path):
+    from ingest.mvnx import load_mvnx
     from ingest.mvnx_writer import write_session_mvnx
     from ingest.session import open_session
-    from ingest.mvnx import load_mvnx
     from tests.test_convert import record_streams
 
     session = record_streams(tmp_path / "s.mcap", [("xsens-mvn", None)])

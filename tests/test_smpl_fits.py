@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.errors import InputError, UsageError
-from body.skeleton import JOINT_INDEX, skeleton_from_height
 from body.fits import KinectFits
+from body.skeleton import JOINT_INDEX, skeleton_from_height
+from core.errors import InputError, UsageError
 from ingest.smpl_fits import frame_time, load_fits, save_fit_npz
 
 

@@ -3,11 +3,11 @@ term does on motions with a known answer, windows, and the causality of the onli
 import numpy as np
 import pytest
 
-from core.errors import UsageError
-from fusion import solve as S
 from body.contacts import contact_points
 from body.skeleton import REST_TO_WORLD, forward_kinematics, pose_to_matrices, skeleton_from_height
+from core.errors import UsageError
 from core.rotations import matrix_to_quat, quat_to_axis_angle
+from fusion import solve as S
 
 SKELETON = skeleton_from_height(1.75)
 FPS = 60.0

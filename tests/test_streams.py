@@ -7,7 +7,7 @@ import pytest
 from core.samples import Sample
 from devices.decoding import decode_capture
 from devices.registry import KINDS
-from sim.streams import SHIPPED, write_shipped_streams, stream_path
+from sim.streams import SHIPPED, stream_path, write_shipped_streams
 from tests.conftest import STREAMS
 
 
