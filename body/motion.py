@@ -7,6 +7,7 @@ trans (T, 3) m, betas (B,), gender (a 0-d string), mocap_framerate (0-d float, H
 joints (T, 24, 3) world positions m, foot_contacts (T, 4) bool in core.conventions.FOOT_CONTACTS
 order, time (T,) s, valid (T,) bool, source (0-d string), provenance (T,) int8 codes into
 provenance_names (strings: how each frame came to be, e.g. measured / interpolated / synthesized),
+contact_source (0-d string: where foot_contacts come from, "" when nothing is known about contact),
 motion_format (a version string). Every array is plain numeric or unicode, so
 ``numpy.load(path, allow_pickle=False)`` opens the file.
 
@@ -85,6 +86,10 @@ class Motion:
     source: str = ""
     provenance: np.ndarray | None = None  # (T,) int8 into provenance_names; None: all 0
     provenance_names: tuple[str, ...] = DEFAULT_PROVENANCE
+    # Where foot_contacts come from ("mvnx", "amass npz", "detected", ...). "" means nothing is known:
+    # the flags are placeholders (all False) that a consumer should detect instead of trusting. None:
+    # "" when foot_contacts is None, else "given".
+    contact_source: str | None = None
 
     def __post_init__(self) -> None:
         t = np.asarray(self.poses).shape[0] if np.ndim(self.poses) else 0
@@ -96,6 +101,8 @@ class Motion:
             "source": self.source,
             "provenance": np.zeros(t, np.int8) if self.provenance is None else self.provenance,
             "provenance_names": tuple(self.provenance_names),
+            "contact_source": (("" if self.foot_contacts is None else "given") if self.contact_source is None
+                               else self.contact_source),
         }
         clean = _validate(values, "Motion", UsageError)
         if clean["mocap_framerate"] == 0.0 and clean["time"].size > 1:
@@ -107,6 +114,11 @@ class Motion:
     @property
     def frame_count(self) -> int:
         return int(self.poses.shape[0])
+
+    @property
+    def contacts_known(self) -> bool:
+        """Whether foot_contacts say something (measured or given), rather than being placeholders."""
+        return self.contact_source != ""
 
     @property
     def layout(self) -> str:
@@ -169,7 +181,7 @@ class Motion:
             "joints": self.joints, "foot_contacts": self.foot_contacts, "time": self.time,
             "valid": self.valid, "source": np.array(self.source), "provenance": self.provenance,
             "provenance_names": np.array(self.provenance_names, dtype=str),
-            "motion_format": np.array(MOTION_FORMAT),
+            "contact_source": np.array(self.contact_source), "motion_format": np.array(MOTION_FORMAT),
         }
 
 
@@ -220,7 +232,7 @@ def _validate(values: dict, where: str, error: type[Exception]) -> dict:
         fail(f"key 'provenance' must be (T,) integer codes below {len(names)}")
     out["provenance"] = prov.astype(np.int8)
     out["provenance_names"] = names
-    for key in ("gender", "source"):
+    for key in ("gender", "source", "contact_source"):
         a = np.asarray(values[key])
         if a.shape != () or a.dtype.kind not in "US":
             fail(f"key {key!r} must be one string")
@@ -231,6 +243,16 @@ def _validate(values: dict, where: str, error: type[Exception]) -> dict:
 
 
 # ---- the file -------------------------------------------------------------------------------------
+def _legacy_contact_source(foot_contacts) -> str:
+    """A file written before contact_source existed: flags that never change in any column were
+    placeholders then (readers wrote zeros, or MVN UpperBody's constant 1), varying ones were given."""
+    flags = np.asarray(foot_contacts)
+    if flags.ndim == 2 and flags.shape[0] > 0 and np.all(flags == flags[:1]):
+        return ""
+    return "given"
+
+
+
 def save_motion(motion: Motion, path: str | Path) -> None:
     """Write ``motion`` to ``path`` atomically (a temporary file beside it, then a rename)."""
     with atomic_output(path, "wb") as handle:
@@ -253,6 +275,7 @@ def load_motion(path: str | Path) -> Motion:
         "source": arrays.get("source", np.array("")),
         "provenance": arrays.get("provenance", np.zeros(t, np.int8)),
         "provenance_names": arrays.get("provenance_names", np.array(DEFAULT_PROVENANCE)),
+        "contact_source": arrays.get("contact_source", np.array(_legacy_contact_source(arrays["foot_contacts"]))),
     }
     clean = _validate(values, str(path), InputError)
     return Motion(**clean)

@@ -135,7 +135,7 @@ def resolve_joint_map(spec: str | Mapping[str, str] | None, bvh: Bvh | None = No
 # ---- MVN -> SMPL ----------------------------------------------------------------------------------
 def motion_from_mvn_segments(orientation: np.ndarray, pelvis: np.ndarray, time_s: np.ndarray, skeleton: Skeleton, *,
                              frame_rate: float = 0.0, foot_contacts: np.ndarray | None = None,
-                             source: str = "") -> Motion:
+                             contact_source: str | None = None, source: str = "") -> Motion:
     """MVN segment orientations (T, 23, 4) (MVN_SEGMENTS order, Z-up world) and the Pelvis segment
     position (T, 3) as a Motion on ``skeleton`` (see the module docstring)."""
     glob = smpl_rotations_from_mvn(orientation)
@@ -145,7 +145,7 @@ def motion_from_mvn_segments(orientation: np.ndarray, pelvis: np.ndarray, time_s
     return Motion(poses=quat_to_axis_angle(matrix_to_quat(local)).reshape(-1, 72), trans=trans,
                   joints=np.array(joints), time=time_s,
                   mocap_framerate=float(frame_rate) if np.isfinite(frame_rate) and frame_rate > 0 else 0.0,
-                  foot_contacts=foot_contacts, source=source)
+                  foot_contacts=foot_contacts, contact_source=contact_source, source=source)
 
 
 # ---- rig geometry -----------------------------------------------------------------------------------

@@ -26,7 +26,7 @@ from body.motion import Motion, smplh_to_smpl
 from body.sampling import sample_linear, sample_rotations, sampling
 from body.skeleton import JOINT_COUNT, Skeleton, forward_kinematics, local_from_global, pose_to_matrices
 from body.so3 import CHUNK_FRAMES, matrices_to_axis_angle
-from core.conventions import SMPL_JOINTS
+from core.conventions import FOOT_CONTACTS, SMPL_JOINTS
 from core.errors import InputError, UsageError
 from fusion import merge as merging
 from fusion.align import RigidTransform, estimate_drift, estimate_rigid, yaw_matrix
@@ -300,11 +300,13 @@ def fuse(imu: Motion, fits, options: FuseOptions = FuseOptions(), *, skeleton: S
     initial_joints = joint_positions(skeleton, init_local, trans)
 
     # 6. contacts and Eq. 2 targets
-    contact_source = "inertial flags"
-    if not flags.any(axis=0).any() or np.all(flags == flags[:1], axis=0).all():
+    # the inertial flags are used as they are, a flag on for the whole take included (someone standing
+    # still); only an input that carries no contacts at all gets them detected
+    contact_source = f"inertial flags ({imu.contact_source})"
+    if not imu.contacts_known:
         detected = detect_contacts(contact_points(initial_joints), grid)
         flags = detected.contacts
-        contact_source = "detected from the inertial foot heights and speeds (the flags never change)"
+        contact_source = "detected from the inertial foot heights and speeds (the inertial input carries no contacts)"
         fallbacks.append(f"contact flags {contact_source}")
     feet = contact_points(initial_joints)
     targets, target_mask, target_stats = contact_targets(feet, flags, grid)
@@ -361,7 +363,8 @@ def fuse(imu: Motion, fits, options: FuseOptions = FuseOptions(), *, skeleton: S
         "alignment": {"global": fit.to_json(), "drift": drift_report, "segment_offsets": offsets_report,
                       "residual_after_alignment_m": _summary(residual)},
         "chair": chair_report,
-        "contacts": {"source": contact_source, "targets": target_stats.to_json(),
+        "contacts": {"source": contact_source, "flags": {name: contact_source for name in FOOT_CONTACTS},
+                     "targets": target_stats.to_json(),
                      "frames_with_contact": int(flags.any(1).sum())},
         "foot_skating_cm": {
             "inertial_aligned": metrics.foot_skating_cm(initial_joints, flags),

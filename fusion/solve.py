@@ -670,12 +670,13 @@ class ContactTargetStats:
 
 
 def contact_targets(feet: np.ndarray, contacts: np.ndarray, time: np.ndarray, *, max_spread_m: float = 0.15,
-                    max_run_fraction: float = 0.95) -> tuple[np.ndarray, np.ndarray, ContactTargetStats]:
+                    max_run_fraction: float | None = None) -> tuple[np.ndarray, np.ndarray, ContactTargetStats]:
     """Eq. 2's targets: each contact run's mean foot-joint position. feet (T, 4, 3) m, contacts (T, 4) bool.
 
     Returns targets (T, 4, 3) (NaN off contact), mask (T, 4), stats. A run whose points spread more than
-    max_spread_m from their mean (a flag that stayed on while the foot moved) or that covers more than
-    max_run_fraction of the sequence (a flag that never changes) is not used: it is counted instead."""
+    max_spread_m from their mean (a flag that stayed on while the foot moved) is not used: it is counted
+    instead. A run over the whole take is a person standing still and is used; max_run_fraction, when
+    given, refuses runs longer than that fraction of the sequence (counted as runs_rejected_length)."""
     from fusion.metrics import contact_runs
 
     feet = np.asarray(feet, np.float64)
@@ -688,7 +689,7 @@ def contact_targets(feet: np.ndarray, contacts: np.ndarray, time: np.ndarray, *,
         for a, b in contact_runs(contacts[:, k]):
             runs += 1
             pts = feet[a:b, k]
-            if (b - a) > max_run_fraction * t and t > 10:
+            if max_run_fraction is not None and (b - a) > max_run_fraction * t and t > 10:
                 length += 1
                 continue
             mean = pts.mean(0)

@@ -23,6 +23,11 @@ forward kinematics on the skeleton the caller chooses (ingest.motion_files: defa
 ``smpl:PATH`` for the subject's own model with the file's betas; with a model file, pelvis =
 trans + J0 as in SMPL, so AMASS's own joints are reproduced).
 
+Foot contacts: an AMASS-style npz may carry ``foot_contacts`` (T, 4) (0/1 or bool, in
+core.conventions.FOOT_CONTACTS order: left heel, left toe, right heel, right toe), as the Motion npz
+and some cleaned datasets do; they are kept (contact_source "amass npz"). Without them the Motion's
+contacts are unknown (contact_source ""), and consumers detect them.
+
 Errors name the file and the key: a missing key, a wrong shape, a NaN (with its frame), a key that
 holds Python objects (``numpy.load`` would need ``allow_pickle=True``: refused, nothing is unpickled).
 """
@@ -36,6 +41,7 @@ import numpy as np
 
 from body.motion import GENDERS, SMPL_POSE_DIM, SMPLH_POSE_DIM, Motion, smplh_to_smpl
 from body.skeleton import Skeleton, forward_kinematics, skeleton_from_height
+from core.conventions import FOOT_CONTACTS
 from core.errors import InputError
 from core.files import finite_floats
 
@@ -63,6 +69,7 @@ class AmassSequence:
     gender: str
     frame_rate: float
     model: str
+    foot_contacts: np.ndarray | None = None  # (T, 4) bool, when the file carries them
 
     @property
     def frame_count(self) -> int:
@@ -75,7 +82,9 @@ class AmassSequence:
         joints = forward_kinematics(skeleton, body, self.trans).positions
         return Motion(poses=self.poses, trans=self.trans, joints=np.array(joints),
                       time=np.arange(self.frame_count) / self.frame_rate, betas=self.betas, gender=self.gender,
-                      mocap_framerate=self.frame_rate, source=f"amass:{self.path} ({self.model})")
+                      mocap_framerate=self.frame_rate, source=f"amass:{self.path} ({self.model})",
+                      foot_contacts=self.foot_contacts,
+                      contact_source="amass npz" if self.foot_contacts is not None else "")
 
 
 def npz_keys(path: str | Path) -> tuple[str, ...]:
@@ -191,4 +200,11 @@ def load_amass(path: str | Path) -> AmassSequence:
     gender = _text(arrays, "gender", path, "neutral")
     if gender not in GENDERS:
         raise InputError(f"{path}: key 'gender' is {gender!r}, not one of {', '.join(GENDERS)}")
-    return AmassSequence(path, poses, trans, betas, gender, float(rate.reshape(())), model)
+    contacts = None
+    if "foot_contacts" in arrays:
+        c = np.asarray(arrays["foot_contacts"])
+        if c.shape != (t, len(FOOT_CONTACTS)) or c.dtype.kind not in "biuf" or not np.all(np.isin(c, (0, 1))):
+            raise InputError(f"{path}: key 'foot_contacts' must be ({t}, {len(FOOT_CONTACTS)}) flags of 0 or 1 "
+                             f"({', '.join(FOOT_CONTACTS)}), not {c.dtype} of shape {c.shape}")
+        contacts = c.astype(bool)
+    return AmassSequence(path, poses, trans, betas, gender, float(rate.reshape(())), model, contacts)

@@ -589,7 +589,7 @@ def sitting_motion(duration_s: float = 60.0, fps: float = 60.0, *, seed: int = 0
     trans = pelvis - sk.offsets[0]
     joints = forward_kinematics(sk, poses, trans).positions
     return Motion(poses=poses, trans=trans, joints=np.array(joints), time=t, mocap_framerate=float(fps),
-                  foot_contacts=contacts, source=f"{SOURCE_SITTING} seed={seed}")
+                  foot_contacts=contacts, source=f"{SOURCE_SITTING} seed={seed}", contact_source="simulation truth")
 
 
 def _segment_rotation(bone: np.ndarray, hinge: np.ndarray, rest_offset: np.ndarray) -> np.ndarray:
@@ -833,7 +833,8 @@ def _simulate_imu(truth: Motion, sk: Skeleton, d: InertialDefects, seed: int) ->
     for k in range(contacts.shape[1]):
         contacts[:, k] = _flip_runs(contacts[:, k], d.contact_flip_fraction, runs, flip_rng)
     return Motion(poses=poses, trans=trans_imu, joints=np.array(joints), time=t_truth + d.clock_offset_s,
-                  mocap_framerate=float(d.rate_hz), foot_contacts=contacts, source="capture_sim:imu")
+                  mocap_framerate=float(d.rate_hz), foot_contacts=contacts, source="capture_sim:imu",
+                  contact_source="simulated inertial flags" if truth.contacts_known else "")
 
 
 def _pick_runs(n: int, runs: int, lengths: tuple[int, int], rng: np.random.Generator,

@@ -193,3 +193,24 @@ def test_an_npz_of_unknown_keys_is_an_input_error_listing_them(tmp_path):
     np.savez(tmp_path / "odd.npz", vertices=np.zeros((3, 3)))
     with pytest.raises(InputError, match=r"odd\.npz: an npz with keys vertices is neither a Motion"):
         convert_file(tmp_path / "odd.npz", tmp_path / "out.csv")
+
+
+def test_foot_contacts_carried_by_an_amass_style_npz_are_kept_with_their_source(tmp_path):
+    flags = np.zeros((6, 4), bool)
+    flags[:, 0] = True  # the left heel down the whole take: someone standing still
+    flags[2:4, 3] = True
+    path, _, _ = _smplh_file(tmp_path / "with_contacts.npz", foot_contacts=flags.astype(np.uint8))
+    motion = load_amass(path).to_motion()
+    np.testing.assert_array_equal(motion.foot_contacts, flags)
+    assert motion.contact_source == "amass npz"
+    plain, _, _ = _smplh_file(tmp_path / "plain.npz")
+    assert load_amass(plain).to_motion().contact_source == ""  # unknown: a consumer detects them
+
+
+def test_foot_contacts_of_the_wrong_shape_or_values_are_refused_naming_the_key(tmp_path):
+    path, _, _ = _smplh_file(tmp_path / "bad.npz", foot_contacts=np.full((6, 4), 2))
+    with pytest.raises(InputError, match="foot_contacts"):
+        load_amass(path)
+    path, _, _ = _smplh_file(tmp_path / "short.npz", foot_contacts=np.zeros((5, 4)))
+    with pytest.raises(InputError, match="foot_contacts"):
+        load_amass(path)

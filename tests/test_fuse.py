@@ -133,12 +133,24 @@ def test_inputs_that_do_not_overlap_in_time_are_refused():
         fuse(imu, fits, FuseOptions(offset_s=100.0), skeleton=SKELETON)
 
 
-def test_contact_flags_that_never_change_fall_back_to_detection_and_say_so():
+def test_an_inertial_input_without_contacts_gets_them_detected_and_says_so():
+    imu, fits, _ = inputs(10.0)  # contacts=None: the Motion knows nothing about contact
+    assert not imu.contacts_known
+    result = fuse(imu, fits, FuseOptions(offset_s=OFFSET_S), skeleton=SKELETON)
+    assert "detected" in result.report["contacts"]["source"]
+    assert set(result.report["contacts"]["flags"]) == {"left_heel", "left_toe", "right_heel", "right_toe"}
+    assert any("contact flags" in line for line in result.report["fallbacks"])
+
+
+def test_flags_that_never_change_are_used_as_given_and_judged_by_their_spread():
     t, _, _ = truth_motion(10.0)
     imu, fits, _ = inputs(10.0, contacts=np.ones((t.size, 4), bool))
     result = fuse(imu, fits, FuseOptions(offset_s=OFFSET_S), skeleton=SKELETON)
-    assert "detected" in result.report["contacts"]["source"]
-    assert any("contact flags" in line for line in result.report["fallbacks"])
+    contacts = result.report["contacts"]
+    assert "detected" not in contacts["source"] and not any("contact flags" in f for f in result.report["fallbacks"])
+    targets = contacts["targets"]
+    assert targets["runs"] == 4 and targets["runs_rejected_length"] == 0
+    assert targets["runs_used"] + targets["runs_rejected_spread"] == 4  # this body walks: its feet do move
 
 
 def test_online_fusion_is_close_to_the_offline_result():

@@ -29,8 +29,8 @@ def _motion(t=30, fps=60.0, dim=72, seed=0):
 def _assert_same(a: Motion, b: Motion):
     for key in ("poses", "trans", "joints", "time", "betas", "foot_contacts", "valid", "provenance"):
         np.testing.assert_array_equal(getattr(a, key), getattr(b, key), err_msg=key)
-    assert (a.gender, a.source, a.provenance_names, a.mocap_framerate) == \
-        (b.gender, b.source, b.provenance_names, b.mocap_framerate)
+    assert (a.gender, a.source, a.provenance_names, a.mocap_framerate, a.contact_source) == \
+        (b.gender, b.source, b.provenance_names, b.mocap_framerate, b.contact_source)
 
 
 @pytest.mark.parametrize("dim", [72, 156])
@@ -158,3 +158,24 @@ def test_resample_slerps_a_constant_rate_rotation_exactly_and_lerps_trans():
     np.testing.assert_array_equal(r.foot_contacts[:, 0], r.time >= 0.5 - 1e-9 - 1 / 120)
     with pytest.raises(UsageError):
         m.resample(0.0)
+
+
+def test_contact_source_says_whether_the_flags_are_known_and_survives_the_npz(tmp_path):
+    m = _motion()
+    assert m.contact_source == "given" and m.contacts_known  # flags handed in without a source
+    unknown = Motion(poses=m.poses, trans=m.trans, joints=m.joints, time=m.time)
+    assert unknown.contact_source == "" and not unknown.contacts_known and not unknown.foot_contacts.any()
+    save_motion(unknown, tmp_path / "u.npz")
+    assert not load_motion(tmp_path / "u.npz").contacts_known
+    from dataclasses import replace
+    measured = replace(m, contact_source="mvnx")
+    save_motion(measured, tmp_path / "m.npz")
+    assert load_motion(tmp_path / "m.npz").contact_source == "mvnx"
+
+
+def test_a_file_from_before_contact_source_treats_never_changing_flags_as_unknown(tmp_path):
+    m = _motion()
+    varying = _write(tmp_path / "varying.npz", contact_source=None)
+    assert load_motion(varying).contact_source == "given"
+    constant = _write(tmp_path / "constant.npz", contact_source=None, foot_contacts=np.ones((m.frame_count, 4), bool))
+    assert load_motion(constant).contact_source == ""

@@ -179,11 +179,24 @@ def test_contact_targets_are_run_means_and_bad_runs_are_counted_not_used():
     contacts = np.zeros((frames, 4), bool)
     contacts[50:100, 0] = True
     contacts[50:100, 1] = True
-    contacts[:, 2] = True  # never changes
     targets, mask, stats = S.contact_targets(feet, contacts, np.arange(frames) / FPS)
     assert np.allclose(targets[50:100, 0, 0], feet[50:100, 0, 0].mean())
-    assert mask[:, 0].sum() == 50 and not mask[:, 1].any() and not mask[:, 2].any()
-    assert (stats.runs, stats.runs_used, stats.runs_rejected_spread, stats.runs_rejected_length) == (3, 1, 1, 1)
+    assert mask[:, 0].sum() == 50 and not mask[:, 1].any()
+    assert (stats.runs, stats.runs_used, stats.runs_rejected_spread, stats.runs_rejected_length) == (2, 1, 1, 0)
+
+
+def test_a_contact_on_for_the_whole_take_is_a_person_standing_still_and_is_used():
+    frames = 200
+    feet = np.zeros((frames, 4, 3))
+    feet[:, 2, 1] = 0.004 * np.sin(np.arange(frames) / 7.0)  # a planted foot, 4 mm of jitter
+    contacts = np.zeros((frames, 4), bool)
+    contacts[:, 2] = True
+    targets, mask, stats = S.contact_targets(feet, contacts, np.arange(frames) / FPS)
+    assert mask[:, 2].all() and np.allclose(targets[:, 2], feet[:, 2].mean(0))
+    assert (stats.runs_used, stats.runs_rejected_length) == (1, 0)
+    # the old rule, on request: a run over 95% of the take refused and counted
+    _, mask, stats = S.contact_targets(feet, contacts, np.arange(frames) / FPS, max_run_fraction=0.95)
+    assert not mask.any() and stats.runs_rejected_length == 1
 
 
 def test_bad_problems_are_refused_with_the_array_named():
