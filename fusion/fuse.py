@@ -31,7 +31,7 @@ from core.errors import InputError, UsageError
 from fusion import merge as merging
 from fusion.align import RigidTransform, estimate_drift, estimate_rigid, yaw_matrix
 from fusion.solve import FixedLagSmoother, Problem, SmoothingWeights, SolverSettings, contact_targets, solve_offline
-from fusion.sync import TimeSync, estimate_time_sync, user_time_sync
+from fusion.sync import CONFIDENCE_THRESHOLD, TimeSync, estimate_time_sync, user_time_sync
 
 ALIGNMENT_MAX_FRAMES = 3000  # frames fed to the global rigid fit: plenty for 4 degrees of freedom
 MIN_OVERLAP_S = 1.0
@@ -50,7 +50,10 @@ class FuseOptions:
     position drift (time constant drift_time_constant_s). kinect_max_gap_s: Kinect frames further apart
     than this are not interpolated across (default 2.5 Kinect frame steps: one missing frame is bridged).
     segment_offsets: estimate each segment's constant rotation between the inertial and the Kinect body
-    (the sensor-to-segment mounting error that a still-pose calibration leaves) and take it out."""
+    (the sensor-to-segment mounting error that a still-pose calibration leaves) and take it out.
+    min_sync_confidence: an estimated offset below this confidence stops the fusion (InputError, so
+    nothing is written on a guess); default fusion.sync.CONFIDENCE_THRESHOLD, calibrated on
+    benchmarks/sync.py."""
 
     online: bool = False
     offset_s: float | None = None
@@ -65,6 +68,7 @@ class FuseOptions:
     solver: SolverSettings = SolverSettings()
     chair_contact_threshold_m: float | None = None
     segment_offsets: bool = True
+    min_sync_confidence: float | None = None
 
 
 @dataclass(frozen=True)
@@ -167,6 +171,16 @@ def _summary(values: np.ndarray) -> dict:
             "p99": float(np.percentile(v, 99)), "max": float(v.max())}
 
 
+def sync_inputs(imu: Motion, fits, skeleton: Skeleton) -> tuple[tuple, dict]:
+    """The arguments fuse hands fusion.sync.estimate_time_sync for these inputs: (args, kwargs).
+    A function of its own so that benchmarks/sync.py measures the sync exactly as fuse runs it."""
+    fit_valid = np.asarray(fits.valid, bool) & np.all(np.isfinite(fits.poses), axis=1) & np.all(np.isfinite(fits.trans), axis=1)
+    imu_local = _smpl_local(imu.poses)
+    fit_local = _smpl_local(np.nan_to_num(fits.poses))
+    fit_joints = joint_positions(skeleton, fit_local, np.nan_to_num(np.asarray(fits.trans, np.float64)))
+    return (imu.time, imu_local, fits.time, fit_local, fit_valid), {"imu_joints": imu.joints, "fit_joints": fit_joints}
+
+
 def fuse(imu: Motion, fits, options: FuseOptions = FuseOptions(), *, skeleton: Skeleton | None = None,
          chair_poses=None, chair_points: np.ndarray | None = None,
          progress: Callable[[int, int], None] | None = None) -> FuseResult:
@@ -203,7 +217,16 @@ def fuse(imu: Motion, fits, options: FuseOptions = FuseOptions(), *, skeleton: S
             raise UsageError(f"--offset must be a number of seconds, not {options.offset_s}")
         sync = user_time_sync(float(options.offset_s), float(np.median(imu.time)))
     else:
-        sync = estimate_time_sync(imu.time, imu_local, fits.time, fit_local, fit_valid)
+        args, kwargs = sync_inputs(imu, fits, skeleton)
+        sync = estimate_time_sync(*args, **kwargs)
+        threshold = CONFIDENCE_THRESHOLD if options.min_sync_confidence is None else options.min_sync_confidence
+        if sync.confidence < threshold:
+            others = ", ".join(f"{o:+.3f} s ({c:.2f})" for o, c in sync.candidates) or "none"
+            raise InputError(
+                f"the time sync is not sure: the best offset {sync.offset_s:+.3f} s (kinect = imu + offset) has "
+                f"confidence {sync.confidence:.2f}, below {threshold:.2f} (at or above it the benchmark's offsets "
+                f"were within 10 ms); runner-up peaks (correlation): {others}; nothing was fused: check the "
+                f"offset and give it with --offset SECONDS")
     timings["sync_s"] = _time.perf_counter() - t0
 
     # 2. the output grid on the Kinect clock, where both inputs have frames

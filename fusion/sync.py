@@ -4,17 +4,30 @@ The clock model: ``kinect_time = imu_time + offset_s + drift * (imu_time - refer
 offset and a linear drift (two free-running clocks whose rates differ by a few tens of ppm), with
 ``offset_s`` taken at ``reference_s``, the middle of the overlap, where it is best determined.
 
-The signal both systems share is how fast each joint turns: the geodesic angle between a joint's
-local rotations in neighbouring frames, per second. It is blind to what differs between the two
-systems and stays constant in time: the world frame and heading (a rigid frame change cancels in
-R_t^T R_t+1 for the root), and the constant mounting or calibration error of a segment (for a local
-rotation C_p^T L C_j the angle between frames is that of L). Per joint, the speed is standardised
-(zero mean, unit variance over its valid frames) so every joint weighs the same; the joints are then
-correlated together: one masked normalised cross-correlation over all of them (the covariance
-summed over the joints over the sum of the variances, each term taken over the frames both
+The signals both systems share, each computed on the system's own frames:
+- how fast each joint turns: the angle between a joint's local rotations in neighbouring frames, per
+  second (for the root, its world rotation). It is blind to what differs between the two systems:
+  the world frame and heading (a rigid frame change cancels in R_t^T R_t+1 for the root) and a
+  segment's constant mounting or calibration error (for a local rotation C_p^T L C_j the angle
+  between frames is that of L);
+- with joint positions given, how the limbs move relative to the body: the velocities of the head,
+  elbows, wrists, knees and ankles in the pelvis frame, R_pelvis^T (p_j - p_pelvis), blind to the
+  world frame too; and the pelvis's vertical velocity (sitting down, standing up), the world's up
+  axis being the same in both.
+Differentiating noisy fits swamps small motions (3 deg of jitter per 30 Hz frame is 130 deg/s of
+apparent turning), so every signal is low-passed before it is differentiated: a Gaussian of
+LOWPASS_SIGMA_S over time (masked frames left out and the kernel renormalised, the same zero-phase
+filter on both systems, so it shifts neither), then a central difference. Channels are weighted by
+how much they move: within a group (angular speeds; velocities) the channels keep their raw
+magnitudes, so a joint that hardly moves, whose Kinect channel is mostly noise, weighs little; each
+group is scaled to unit total variance on each side, so the two groups weigh the same. The channels
+are correlated together: one masked normalised cross-correlation over all of them (the covariance
+summed over the channels over the sum of the variances, each term taken over the frames both
 systems have at that lag), computed with FFTs on a uniform grid finer than the Kinect rate
 (200 Hz: 5 ms steps) and refined below one step by a parabola through the peak and its neighbours.
-Invalid or missing Kinect frames are masked out of every sum, never counted as zeros.
+Invalid or missing Kinect frames are masked out of every sum, never counted as zeros. A lag is only
+considered where the two overlap by at least MIN_OVERLAP_S and by OVERLAP_FRACTION of the shorter
+sequence: the search range follows the take.
 
 Drift: the same search (within +-1 s of the global offset) in 4 to 8 consecutive windows of the
 overlap, each at least ``DRIFT_WINDOW_MIN_S`` long; windows with a weak peak do not vote. A
@@ -25,7 +38,7 @@ take, windows that disagree) the drift stays 0 and ``windows`` is 1. With the dr
 times are mapped back by it and the offset is refined over the whole overlap.
 
 Confidence (0..1): with rho1 the normalised correlation at the peak and rho2 the highest other
-local maximum outside +-0.5 s of it (within the search range; 0 if none or negative),
+local maximum outside +-PEAK_EXCLUSION_S of it (within the search range; 0 if none or negative),
 
     confidence = min(1, (rho1 - rho2) / 0.2) * min(1, rho1 / 0.5)     (0 when rho1 <= 0)
 
@@ -33,7 +46,10 @@ The margin rho1 - rho2 is what guards against picking the wrong peak: a correlat
 a minute of motion with ~1 Hz content has a standard error of about 0.05, so a margin of 0.2 (four
 of those) and a peak correlation of 0.5 or more get full confidence; a periodic motion (walking:
 many near-equal peaks) or a weak correlation lowers it. A peak on the border of the search range
-gets 0 (the true offset may lie outside it: widen ``max_offset_s``).
+gets 0 (the true offset may lie outside it: widen ``max_offset_s``). The threshold that makes the
+confidence a promise, CONFIDENCE_THRESHOLD, is calibrated on benchmarks/sync.py (README "Time sync"):
+above it the offset was within 10 ms in at least 99% of the benchmark's cases. TimeSync keeps the
+runner-up peaks (``candidates``) for the report.
 """
 from __future__ import annotations
 
@@ -55,7 +71,23 @@ DEFAULT_SYNC_JOINTS = tuple(JOINT_INDEX[name] for name in (
 ))
 DEFAULT_GRID_HZ = 200.0  # 5 ms steps: below the Kinect's 33 ms frame, refined further by the parabola
 MAX_GRID_SAMPLES = 2 ** 21  # the grid rate drops for sequences so long that 200 Hz would exceed this
-MIN_OVERLAP_S = 2.0  # a correlation over less than this is not trusted (a few movements at most)
+MIN_OVERLAP_S = 1.0  # a correlation over less than this is not trusted (a movement or two at most)
+OVERLAP_FRACTION = 0.5  # ... nor over less than this share of the shorter sequence
+LOWPASS_SIGMA_S = 0.06  # the low-pass before differentiating: a Gaussian of this sigma (-3 dB near 3 Hz)
+LOWPASS_COVERAGE = 0.5  # a smoothed frame needs this share of its kernel's weight on observed frames
+# Joints whose motion relative to the pelvis carries the take: head, elbows, wrists, knees, ankles.
+DEFAULT_LIMB_JOINTS = tuple(JOINT_INDEX[name] for name in (
+    "head", "left_elbow", "right_elbow", "left_wrist", "right_wrist", "left_knee", "right_knee",
+    "left_ankle", "right_ankle",
+))
+CANDIDATES = 3  # runner-up peaks kept for the report
+# Below this confidence the offset is not trusted (fuse stops): calibrated on benchmarks/sync.py, where
+# at or above it at least 99% of the offsets were within 10 ms (README "Time sync").
+CONFIDENCE_THRESHOLD = 0.94
+TOLERANCE_S = 0.010  # the confidence is about the offset being within this of the truth
+PEAK_FIT_S = 0.1  # the parabola that measures the peak's width is fitted over +-this around it
+UNCERTAINTY_SCALE = 0.13  # raw standard errors are ~7x the measured errors: calibrated on benchmarks/sync.py
+CLIP_MADS = 5.0  # a channel value beyond this many robust standard deviations from its median is clipped
 GAP_STEPS = 1.5  # a time step longer than this many median steps is a gap (as ingest.smpl_fits)
 PEAK_EXCLUSION_S = 0.5  # the runner-up peak is sought outside +-this around the best one
 CONFIDENCE_MARGIN = 0.2  # peak minus runner-up for full confidence (module docstring)
@@ -88,6 +120,9 @@ class TimeSync:
     peak_correlation: float
     method: str
     windows: int = 1
+    candidates: tuple[tuple[float, float], ...] = ()  # runner-up peaks: (offset s, correlation), best first
+    uncertainty_s: float = float("nan")  # the offset's standard error, s (nan: not estimated)
+    on_border: bool = False  # the peak lies on the border of the search range (confidence 0)
 
     def to_kinect(self, imu_time: np.ndarray) -> np.ndarray:
         t = np.asarray(imu_time, dtype=np.float64)
@@ -103,6 +138,9 @@ class TimeSync:
             "method": self.method, "offset_s": float(self.offset_s), "drift_ppm": float(self.drift * 1e6),
             "reference_s": float(self.reference_s), "confidence": float(self.confidence),
             "peak_correlation": float(self.peak_correlation), "windows": int(self.windows),
+            "runner_up_peaks": [{"offset_s": o, "correlation": c} for o, c in self.candidates],
+            "offset_uncertainty_s": float(self.uncertainty_s) if np.isfinite(self.uncertainty_s) else None,
+            "peak_on_border": bool(self.on_border),
         }
 
 
@@ -163,11 +201,101 @@ def angular_speed(time_s: np.ndarray, local_rotations: np.ndarray, valid: np.nda
     return np.where(usable, angle / dt, np.nan)
 
 
-def _standardise(speed: np.ndarray) -> np.ndarray:
-    """(T, J) -> per joint zero mean and unit std over the finite frames (NaN kept)."""
-    mean = np.nanmean(speed, axis=0)
-    std = np.nanstd(speed, axis=0)
-    return (speed - mean) / np.where(std > 0, std, 1.0)
+def _lowpass(t: np.ndarray, x: np.ndarray, ok: np.ndarray, sigma_s: float) -> np.ndarray:
+    """(T, C) values on frames ``t`` (about uniform) smoothed by a Gaussian of sigma_s seconds over
+    the frames where ``ok`` (T,) (a kernel renormalised over the observed frames). NaN where less than
+    LOWPASS_COVERAGE of the kernel's weight lies on observed frames, or where x is not finite."""
+    from scipy.ndimage import gaussian_filter1d
+
+    ok = ok & np.all(np.isfinite(x), axis=1)
+    sigma = sigma_s / float(np.median(np.diff(t)))
+    if sigma < 0.3:  # below a third of a frame the kernel is one frame: nothing to smooth
+        return np.where(ok[:, None], x, np.nan)
+    w = gaussian_filter1d(ok.astype(np.float64), sigma, mode="constant", truncate=3.0)
+    num = gaussian_filter1d(np.where(ok[:, None], x, 0.0), sigma, axis=0, mode="constant", truncate=3.0)
+    peak = gaussian_filter1d(np.ones(1), sigma, mode="constant", truncate=3.0)[0]  # a lone frame's own weight
+    covered = (w >= LOWPASS_COVERAGE) & (w > peak * 1.000001)  # more than one observed frame under the kernel
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(covered[:, None], num / w[:, None], np.nan)
+
+
+def _central_difference(t: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """(T, C) -> d/dt by central differences (one-sided at the ends); NaN where a neighbour is NaN or
+    a time gap (GAP_STEPS median steps) lies between."""
+    n = t.size
+    prev_i = np.concatenate([[0], np.arange(n - 1)])
+    next_i = np.concatenate([np.arange(1, n), [n - 1]])
+    link = np.diff(t) <= _gap_limit(t)
+    linked = np.concatenate([[True], link]) & np.concatenate([link, [True]])
+    dt = (t[next_i] - t[prev_i])[:, None]
+    d = (x[next_i] - x[prev_i]) / dt
+    return np.where(linked[:, None], d, np.nan)
+
+
+def _continuous_quaternions(local: np.ndarray) -> np.ndarray:
+    """(T, J, 3, 3) rotations -> (T, J, 4) quaternions with each joint's sign kept continuous in time
+    (q and -q are one rotation; a smoothing filter must not average the two)."""
+    from core.rotations import matrix_to_quat
+
+    q = matrix_to_quat(local)
+    dots = np.sum(q[1:] * q[:-1], axis=-1)
+    flips = np.concatenate([np.ones((1,) + dots.shape[1:]), np.cumprod(np.where(dots < 0, -1.0, 1.0), axis=0)])
+    return q * flips[..., None]
+
+
+def sync_channels(time_s: np.ndarray, local_rotations: np.ndarray, valid: np.ndarray | None = None,
+                  joints: np.ndarray | None = None, *, rotation_joints=DEFAULT_SYNC_JOINTS,
+                  limb_joints=DEFAULT_LIMB_JOINTS, sigma_s: float = LOWPASS_SIGMA_S) -> np.ndarray:
+    """The signals the sync correlates (module docstring), (T, C) on the sequence's own frames, NaN
+    where not observed: the low-passed angular speed of each of ``rotation_joints`` (rad/s), then,
+    with ``joints`` (T, 24, 3) world positions, the low-passed velocities of ``limb_joints`` in the
+    pelvis frame (3 each) and the pelvis's vertical velocity (m/s). Groups are scaled to unit total
+    variance (``_normalise_groups``), channels within a group keep their relative magnitudes."""
+    t = _check_times(time_s, "sync signals")
+    r = np.asarray(local_rotations, dtype=np.float64)
+    ok = np.ones(t.size, bool) if valid is None else np.asarray(valid, bool)
+    ok = ok & np.all(np.isfinite(r), axis=(1, 2, 3))
+    # unobserved frames hold the identity for the conversion; the low-pass leaves them out
+    rot = np.where(ok[:, None, None, None], r[:, list(rotation_joints)], np.eye(3))
+    q = _lowpass(t, _continuous_quaternions(rot).reshape(t.size, -1), ok, sigma_s).reshape(t.size, -1, 4)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    n = t.size
+    prev_i = np.concatenate([[0], np.arange(n - 1)])
+    next_i = np.concatenate([np.arange(1, n), [n - 1]])
+    chord = np.linalg.norm(q[next_i] - q[prev_i], axis=-1)  # NaN propagates from unobserved frames
+    with np.errstate(invalid="ignore"):
+        angle = 4.0 * np.arcsin(np.clip(chord / 2.0, 0.0, 1.0))
+    speed = angle / (t[next_i] - t[prev_i])[:, None]
+    link = np.diff(t) <= _gap_limit(t)
+    speed[~(np.concatenate([[True], link]) & np.concatenate([link, [True]]))] = np.nan
+    groups = [speed]
+    if joints is not None:
+        p = np.asarray(joints, dtype=np.float64)
+        if p.shape != (t.size, 24, 3):
+            raise InputError(f"sync signals: joints must be ({t.size}, 24, 3), not {p.shape}")
+        ok_p = ok & np.all(np.isfinite(p), axis=(1, 2))
+        root = np.where(ok[:, None, None], r[:, 0], np.eye(3))
+        rel = np.einsum("tki,tjk->tji", root, np.nan_to_num(p[:, list(limb_joints)] - p[:, :1]))  # R0^T (p_j - p_0)
+        values = np.concatenate([rel.reshape(t.size, -1), np.nan_to_num(p[:, 0, 2:3])], axis=1)
+        groups.append(_central_difference(t, _lowpass(t, values, ok_p, sigma_s)))
+    return np.concatenate([_normalise_group(g) for g in groups], axis=1)
+
+
+def _normalise_group(x: np.ndarray) -> np.ndarray:
+    """(T, C) one group of channels: each channel clipped to its median +- CLIP_MADS robust standard
+    deviations (a gross bad fit, a limb flipped for a frame, is a spike of any height in a derivative:
+    clipped, it weighs no more than a fast movement), its mean removed, and the group scaled to unit
+    total variance over its finite frames (the channels keep their relative magnitudes)."""
+    if np.isfinite(x).any():
+        med = np.nanmedian(x, axis=0)
+        scale = 1.4826 * np.nanmedian(np.abs(x - med), axis=0)
+        limit = CLIP_MADS * np.where(scale > 0, scale, np.inf)
+        with np.errstate(invalid="ignore"):
+            x = np.clip(x, med - limit, med + limit)
+    mean = np.nanmean(x, axis=0) if np.isfinite(x).any() else np.zeros(x.shape[1])
+    centred = x - np.nan_to_num(mean)
+    total = float(np.nansum(np.nanvar(x, axis=0))) if np.isfinite(x).any() else 0.0
+    return centred / np.sqrt(total) if total > 0 else centred
 
 
 def _to_grid(t: np.ndarray, x: np.ndarray, start: float, step: float, count: int) -> tuple[np.ndarray, np.ndarray]:
@@ -237,17 +365,49 @@ class _Peak:
     rho1: float  # correlation at the peak
     rho2: float  # best correlation outside +-PEAK_EXCLUSION_S of it (nan: none)
     on_border: bool
+    candidates: tuple[tuple[float, float], ...] = ()  # the runner-up local maxima: (offset s, correlation)
+    uncertainty_s: float = float("inf")  # the offset's standard error (``_uncertainty``)
 
     @property
     def confidence(self) -> float:
-        return _confidence(self.rho1, self.rho2, self.on_border)
+        return _confidence(self.rho1, self.rho2, self.on_border, self.uncertainty_s)
 
 
-def _confidence(rho1: float, rho2: float, on_border: bool) -> float:
+def _confidence(rho1: float, rho2: float, on_border: bool, uncertainty_s: float = 0.0) -> float:
+    """The margin over the runner-up peak (the right peak) times the chance that the offset is
+    within TOLERANCE_S of the truth given its standard error (the right place on that peak)."""
     if on_border or not np.isfinite(rho1) or rho1 <= 0:
         return 0.0
+    from math import erf, sqrt
+
     runner_up = max(float(rho2), 0.0) if np.isfinite(rho2) else 0.0
-    return float(np.clip((rho1 - runner_up) / CONFIDENCE_MARGIN, 0.0, 1.0) * min(1.0, rho1 / CONFIDENCE_RHO))
+    margin = float(np.clip((rho1 - runner_up) / CONFIDENCE_MARGIN, 0.0, 1.0) * min(1.0, rho1 / CONFIDENCE_RHO))
+    if not np.isfinite(uncertainty_s):
+        return 0.0
+    within = erf(TOLERANCE_S / (sqrt(2.0) * uncertainty_s)) if uncertainty_s > 0 else 1.0
+    return margin * within
+
+
+def _uncertainty(values: np.ndarray, k: int, step: float, rho1: float, overlap_s: float) -> tuple[float, float]:
+    """(standard error of the peak's offset, s; the peak's width w, s). A parabola through the
+    correlation within +-PEAK_FIT_S of the peak gives its curvature, the width of a Gaussian peak
+    rho1 exp(-tau^2 / 2 w^2); the overlap holds N = overlap / (sqrt(2 pi) w) independent stretches of
+    signal, and the peak of a correlation rho1 over N of them moves by about
+    UNCERTAINTY_SCALE * w sqrt((1 - rho1^2) / (rho1^2 N)) (time-delay estimation)."""
+    half = max(1, int(round(PEAK_FIT_S / step)))
+    lo, hi = max(0, k - half), min(values.size, k + half + 1)
+    y = values[lo:hi]
+    x = (np.arange(lo, hi) - k) * step
+    keep = np.isfinite(y)
+    if keep.sum() < 3 or rho1 <= 0:
+        return float("inf"), float("nan")
+    a = np.polyfit(x[keep], y[keep], 2)[0]
+    if not a < 0:
+        return float("inf"), float("nan")
+    width = float(np.sqrt(rho1 / (-2.0 * a)))
+    n = max(overlap_s / (np.sqrt(2.0 * np.pi) * width), 1.0)
+    rho = min(rho1, 0.999)
+    return float(UNCERTAINTY_SCALE * width * np.sqrt((1.0 - rho * rho) / (rho * rho * n))), width
 
 
 def _search(imu_t, imu_x, kin_t, kin_x, lo: float, hi: float, step: float, min_count: int,
@@ -289,19 +449,28 @@ def _search(imu_t, imu_x, kin_t, kin_x, lo: float, hi: float, step: float, min_c
             shift = float(np.clip(0.5 * (y0 - y2) / curvature, -0.5, 0.5))
             rho1 = float(y1 - 0.25 * (y0 - y2) * shift)
     taus = (q0 - i0) + lags * step
-    rho2 = _runner_up(values, np.abs(taus - taus[k]) > PEAK_EXCLUSION_S)
+    candidates = _runner_ups(values, taus, np.abs(taus - taus[k]) > PEAK_EXCLUSION_S)
+    rho2 = candidates[0][1] if candidates else float("nan")
     on_border = k == 0 or k == values.size - 1 or not np.isfinite(values[k - 1]) or not np.isfinite(values[k + 1])
-    return _Peak(float(taus[k] + shift * step), rho1, rho2, bool(on_border))
+    uncertainty, _ = _uncertainty(values, k, step, rho1, float(count[lags[k] % n]) * step)
+    return _Peak(float(taus[k] + shift * step), rho1, rho2, bool(on_border), candidates, uncertainty)
 
 
-def _runner_up(values: np.ndarray, far: np.ndarray) -> float:
-    """The highest local maximum of ``values`` where ``far`` (nan: none). A local maximum, not any
-    value: the main peak's own flank beyond the exclusion zone is no competing offset."""
+def _runner_ups(values: np.ndarray, taus: np.ndarray, far: np.ndarray) -> tuple[tuple[float, float], ...]:
+    """The CANDIDATES highest local maxima of ``values`` where ``far``, best first, as (offset s,
+    correlation), each at least PEAK_EXCLUSION_S from those before it. Local maxima, not any value:
+    the main peak's own flank beyond the exclusion zone is no competing offset."""
     v = np.where(np.isfinite(values), values, -np.inf)
     left = np.concatenate([[-np.inf], v[:-1]])
     right = np.concatenate([v[1:], [-np.inf]])
-    local = far & np.isfinite(values) & (v >= left) & (v >= right)
-    return float(np.max(values[local])) if local.any() else float("nan")
+    local = np.flatnonzero(far & np.isfinite(values) & (v >= left) & (v >= right))
+    out: list[tuple[float, float]] = []
+    for i in local[np.argsort(-values[local], kind="stable")]:
+        if all(abs(taus[i] - o) > PEAK_EXCLUSION_S for o, _ in out):
+            out.append((float(taus[i]), float(values[i])))
+        if len(out) == CANDIDATES:
+            break
+    return tuple(out)
 
 
 def _theil_sen(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
@@ -312,15 +481,18 @@ def _theil_sen(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
 
 
 def estimate_time_sync(imu_time, imu_local_rotations, fit_time, fit_local_rotations, fit_valid, *,
+                       imu_joints=None, fit_joints=None,
                        joints=DEFAULT_SYNC_JOINTS, max_offset_s: float | None = 10.0, fit_drift: bool = True,
                        grid_hz: float | None = None, initial_offset_s: float = 0.0) -> TimeSync:
     """Offset and drift of the Kinect clock against the IMU clock (module docstring for the method).
 
     imu_time (Ti,) s and imu_local_rotations (Ti, J>=24, 3, 3) (NaN frames are masked); fit_time (Tk,)
-    s on the Kinect clock, fit_local_rotations (Tk, 24, 3, 3), fit_valid (Tk,) bool. The offset is
-    sought in initial_offset_s +- max_offset_s (None: every lag with 2 s of overlap); grid_hz: the
-    correlation grid (default 200 Hz, lower for very long takes). Raises InputError when no Kinect
-    frame is valid, when less than 2 s of overlap is possible, or when either signal is motionless.
+    s on the Kinect clock, fit_local_rotations (Tk, 24, 3, 3), fit_valid (Tk,) bool; imu_joints,
+    fit_joints: (T, 24, 3) world joint positions of each (both or neither: the limb signals). The
+    offset is sought in initial_offset_s +- max_offset_s (None: every lag with enough overlap);
+    grid_hz: the correlation grid (default 200 Hz, lower for very long takes). Raises InputError
+    when no Kinect frame is valid, when the overlap can be nowhere long enough, or when either
+    signal is motionless.
     """
     imu_t = _check_times(imu_time, "IMU sequence")
     kin_t = _check_times(fit_time, "Kinect fits")
@@ -341,18 +513,22 @@ def estimate_time_sync(imu_time, imu_local_rotations, fit_time, fit_local_rotati
     if max_offset_s is not None and (not np.isfinite(max_offset_s) or max_offset_s <= 0):
         raise UsageError(f"max_offset_s must be positive, not {max_offset_s}")
 
+    if (imu_joints is None) != (fit_joints is None):
+        raise UsageError("time sync takes the joint positions of both inputs or of neither")
     imu_speed = angular_speed(imu_t, imu_r[:, joints], None)
     kin_speed = angular_speed(kin_t, kin_r[:, joints], valid)
-    for what, s in (("IMU sequence", imu_speed), ("Kinect fits", kin_speed)):
-        rows = s[np.all(np.isfinite(s), axis=1)]
+    for what, speed in (("IMU sequence", imu_speed), ("Kinect fits", kin_speed)):
+        rows = speed[np.all(np.isfinite(speed), axis=1)]
         if rows.shape[0] < 3 or float(np.max(np.std(rows, axis=0))) < MOTIONLESS_RAD_S:
             raise InputError(f"{what}: the joints do not move (angular speed constant), so the clocks "
                              "cannot be synchronised from motion: give the offset (--offset SECONDS)")
-    imu_x, kin_x = _standardise(imu_speed), _standardise(kin_speed)
+    imu_x = sync_channels(imu_t, imu_r, None, imu_joints, rotation_joints=joints)
+    kin_x = sync_channels(kin_t, kin_r, valid, fit_joints, rotation_joints=joints)
 
     # the widest lag range possible, then the requested one within it
-    reach_lo = kin_t[0] - imu_t[-1] + MIN_OVERLAP_S
-    reach_hi = kin_t[-1] - imu_t[0] - MIN_OVERLAP_S
+    min_overlap = max(MIN_OVERLAP_S, OVERLAP_FRACTION * min(imu_t[-1] - imu_t[0], kin_t[-1] - kin_t[0]))
+    reach_lo = kin_t[0] - imu_t[-1] + min_overlap
+    reach_hi = kin_t[-1] - imu_t[0] - min_overlap
     if max_offset_s is None:
         lo, hi = reach_lo, reach_hi
     else:
@@ -360,7 +536,7 @@ def estimate_time_sync(imu_time, imu_local_rotations, fit_time, fit_local_rotati
         hi = min(reach_hi, initial_offset_s + max_offset_s)
     no_overlap = InputError(
         f"the IMU sequence ({imu_t[0]:.3f}..{imu_t[-1]:.3f} s) and the Kinect fits ({kin_t[0]:.3f}.."
-        f"{kin_t[-1]:.3f} s) cannot overlap by {MIN_OVERLAP_S:g} s of valid frames at any offset "
+        f"{kin_t[-1]:.3f} s) cannot overlap by {min_overlap:.2f} s of valid frames at any offset "
         f"within {initial_offset_s:g} +- {max_offset_s} s: give the offset (--offset SECONDS)")
     if hi < lo:
         raise no_overlap
@@ -369,7 +545,7 @@ def estimate_time_sync(imu_time, imu_local_rotations, fit_time, fit_local_rotati
     if not np.isfinite(rate) or rate <= 0:
         raise UsageError(f"grid_hz must be positive, not {grid_hz}")
     step = 1.0 / rate
-    min_count = int(np.ceil(MIN_OVERLAP_S / step))
+    min_count = int(np.ceil(min_overlap / step))
 
     peak = _search(imu_t, imu_x, kin_t, kin_x, lo, hi, step, min_count)
     if peak is None:
@@ -384,7 +560,7 @@ def estimate_time_sync(imu_time, imu_local_rotations, fit_time, fit_local_rotati
         centres, offsets = [], []
         for w0, w1 in pairwise(edges):
             p = _search(imu_t, imu_x, kin_t, kin_x, offset - DRIFT_SEARCH_S, offset + DRIFT_SEARCH_S, step,
-                        min_count, span=(w0, w1))
+                        int(np.ceil(OVERLAP_FRACTION * (w1 - w0) / step)), span=(w0, w1))
             if p is not None and p.confidence >= MIN_WINDOW_CONFIDENCE:
                 centres.append(0.5 * (w0 + w1))
                 offsets.append(p.offset_s)
@@ -403,5 +579,6 @@ def estimate_time_sync(imu_time, imu_local_rotations, fit_time, fit_local_rotati
                                 step, min_count)
                     offset = off if p is None or p.on_border else off + (p.offset_s - off) * (1.0 + drift)
                     rho1 = rho1 if p is None else max(rho1, p.rho1)
-    confidence = _confidence(rho1, peak.rho2, peak.on_border)
-    return TimeSync(float(offset), drift, float(reference), confidence, float(rho1), "cross-correlation", windows)
+    confidence = _confidence(rho1, peak.rho2, peak.on_border, peak.uncertainty_s)
+    return TimeSync(float(offset), drift, float(reference), confidence, float(rho1), "cross-correlation", windows,
+                    peak.candidates, peak.uncertainty_s, peak.on_border)

@@ -274,3 +274,21 @@ def test_motionless_inputs_cannot_be_synchronised_and_the_message_says_to_give_t
     with pytest.raises(InputError, match="--offset"):
         fuse(imu, fits, skeleton=SKELETON)
     assert fuse(imu, fits, FuseOptions(offset_s=1.0), skeleton=SKELETON).motion.frame_count > 500
+
+
+def test_a_sync_that_is_not_sure_stops_the_fusion_naming_the_best_offset_and_its_confidence():
+    imu, _, _ = inputs(12.0, seed=0)
+    _, unrelated_fits, _ = inputs(12.0, seed=5)  # another motion: nothing in common to find
+    with pytest.raises(InputError, match=r"not sure.*confidence.*--offset"):
+        fuse(imu, unrelated_fits, skeleton=SKELETON)
+    # the same pair with the offset given, or the threshold lowered on purpose, goes through
+    assert fuse(imu, unrelated_fits, FuseOptions(offset_s=OFFSET_S), skeleton=SKELETON).motion.frame_count > 0
+    assert fuse(imu, unrelated_fits, FuseOptions(min_sync_confidence=0.0), skeleton=SKELETON).sync.confidence < 0.94
+
+
+def test_the_report_keeps_the_runner_up_peaks_and_the_offset_uncertainty():
+    imu, fits, _ = inputs(30.0)
+    sync = fuse(imu, fits, skeleton=SKELETON).report["time_sync"]
+    assert sync["confidence"] >= 0.94 and sync["offset_uncertainty_s"] < 0.010
+    assert isinstance(sync["runner_up_peaks"], list) and all(p["correlation"] < sync["peak_correlation"]
+                                                             for p in sync["runner_up_peaks"])
