@@ -82,6 +82,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from body.rig import Bvh, BvhJoint
+from body.skeleton import mvn_name
 from core.conventions import CM, FRAME_TO_WORLD, SMPL_JOINTS
 from core.rotations import (
     quat_conjugate,
@@ -95,7 +96,9 @@ from core.rotations import (
 ISB_FROM_XSENS = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 
 # Sign of each angle (about joint x, y, z) per MVNX joint label, measured on the real take (module
-# docstring table); legs unverified (all zero in the take), mirrored like the arms.
+# docstring table); legs unverified (all zero in the take), mirrored like the arms. Labels as MVNX
+# version 4 writes them; older labels are read through body.skeleton.MVN_NAME_ALIASES (version 3's
+# jRightC7Shoulder is jRightT4Shoulder).
 _TRUNK = (1.0, 1.0, -1.0)  # flexion (about joint z = right) positive forwards
 _RIGHT = (-1.0, 1.0, 1.0)
 _LEFT = (1.0, -1.0, 1.0)
@@ -135,9 +138,10 @@ def joint_angles_from_orientations(orientation: np.ndarray, joints: list[tuple[s
                                    sequence: str = "ZXY") -> np.ndarray:
     """MVN's joint angles, (T, J, 3) degrees about joint (x, y, z), from segment orientations (T, S, 4).
 
-    joints: (label, parent segment index, child segment index) per joint, in the output's order;
-    tpose, tpose_isb: (S, 4) the special frames' orientations (None: the segment frames are used as
-    they are). sequence "ZXY" reproduces MVNX ``jointAngle``, "XZY" ``jointAngleXZY``.
+    joints: (label, parent segment index, child segment index) per joint, in the output's order (a
+    label of any MVNX version: its signs are looked up under body.skeleton.mvn_name); tpose,
+    tpose_isb: (S, 4) the special frames' orientations (None: the segment frames are used as they
+    are). sequence "ZXY" reproduces MVNX ``jointAngle``, "XZY" ``jointAngleXZY``.
     """
     if sequence not in JOINT_ANGLE_SEQUENCES:
         raise ValueError(f"sequence must be one of {JOINT_ANGLE_SEQUENCES}, not {sequence!r}")
@@ -146,7 +150,7 @@ def joint_angles_from_orientations(orientation: np.ndarray, joints: list[tuple[s
     children = [c for _, _, c in joints]
     # J = C Rp^T Rc C^T, the child's frame in the parent's, in joint axes
     relative = np.einsum("ij,tnkj,tnkl,ml->tnim", ISB_FROM_XSENS, isb[:, parents], isb[:, children], ISB_FROM_XSENS)
-    signs = np.array([JOINT_ANGLE_SIGNS.get(label, _TRUNK) for label, _, _ in joints])
+    signs = np.array([JOINT_ANGLE_SIGNS.get(mvn_name(label), _TRUNK) for label, _, _ in joints])
     return np.rad2deg(euler_from_matrices(sequence, relative)) * signs
 
 

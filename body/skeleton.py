@@ -419,12 +419,44 @@ def offsets_from_joints(joints: np.ndarray, root_offset: bool = False) -> np.nda
 
 
 # ---- (b) the exact Xsens skeleton of an MVNX subject -------------------------------------------------
+# MVN joint and point names that changed between MVNX versions: the name this module's tables use
+# (MVNX version 4, MVN 2018 and later) -> the names older versions write for the same thing. This is
+# the one alias table: skeleton_from_mvn_points, body.mvn's joint-angle signs and ingest.mvnx_motion
+# (skeleton, joint angles, MVN-rig offsets) all read names through mvn_name. MVN names a joint's
+# points after the joint, so one entry covers the joint label and its point on both segments.
+# Version 3 (MVN Studio 4.x) calls the clavicle joints on T8 after C7 where version 4 says T4 (the
+# same point: the T8 segment's sternoclavicular joint). Its hands have pTopOfHand, pPinky and
+# pBallHand but no pHandPalm; that is no rename (the ball of the hand is another point), see
+# skeleton_from_mvn_points for where the hand joint goes then.
+MVN_NAME_ALIASES: dict[str, tuple[str, ...]] = {
+    "jRightT4Shoulder": ("jRightC7Shoulder",),
+    "jLeftT4Shoulder": ("jLeftC7Shoulder",),
+}
+_MVN_CURRENT_NAME = {old: new for new, olds in MVN_NAME_ALIASES.items() for old in olds}
+
+
+def mvn_name(name: str) -> str:
+    """The name this project uses for an MVN joint or point label, or for a "Segment/point" string,
+    whichever MVNX version wrote it (MVN_NAME_ALIASES); names without an alias come back as they are."""
+    segment, sep, label = name.rpartition("/")
+    return segment + sep + _MVN_CURRENT_NAME.get(label, label)
+
+
+def mvn_names_of(name: str) -> tuple[str, ...]:
+    """Every name MVN has written for a joint or point label or "Segment/point" (this project's
+    first, then the older ones), for error messages that say what was looked for."""
+    segment, sep, label = mvn_name(name).rpartition("/")
+    return tuple(segment + sep + n for n in (label, *MVN_NAME_ALIASES.get(label, ())))
+
+
 # SMPL joint -> (MVN segments whose orientation drives the joint's rotation, "Segment/point" where
-# the joint sits). The spine: SMPL has three joints where MVN has four lumbar/thoracic segments; L5
-# and L3 together make spine1 (their mean rotation), T12 is spine2, T8 spine3, so spine1-3 sit on the
-# joints L5S1, L1T12 and T9T8. Shoulders (MVN's clavicle segments) are SMPL's collars; the toes are
-# SMPL's feet (the foot joint is the ball of the foot, jBallFoot). SMPL's hand joint has no MVN joint:
-# it is the palm point of the MVN hand, driven by the hand segment (the wrist rotation).
+# the joint sits; names as MVNX version 4 writes them, older ones through MVN_NAME_ALIASES). The
+# spine: SMPL has three joints where MVN has four lumbar/thoracic segments; L5 and L3 together make
+# spine1 (their mean rotation), T12 is spine2, T8 spine3, so spine1-3 sit on the joints L5S1, L1T12
+# and T9T8. Shoulders (MVN's clavicle segments) are SMPL's collars; the toes are SMPL's feet (the
+# foot joint is the ball of the foot, jBallFoot). SMPL's hand joint has no MVN joint: it is the palm
+# point of the MVN hand, driven by the hand segment (the wrist rotation); where a subject has no
+# palm point (a live stream, MVNX version 3) skeleton_from_mvn_points places it by proportions.
 MVN_TO_SMPL: dict[str, tuple[tuple[str, ...], str]] = {
     "pelvis": (("Pelvis",), "Pelvis/pHipOrigin"),
     "left_hip": (("LeftUpperLeg",), "Pelvis/jLeftHip"),
@@ -468,27 +500,46 @@ def skeleton_from_mvn_points(points: Mapping[str, np.ndarray], where: str = "MVN
     """The exact Xsens skeleton of an MVN subject, as SMPL offsets, from its segment points.
 
     points: {"Segment/point": (3,) m} at MVN's identity pose (every segment frame = world; MVN's
-    frame, x forward, y left, z up). The SMPL joints sit on the MVN joint points of MVN_TO_SMPL;
-    offsets[0] = 0, so ``trans`` is the MVN Pelvis segment position. A subject without the palm
-    points (one from a live stream, whose scale packets carry only the joint points) gets its SMPL
-    hand joints from Winter's proportions instead: HAND_JOINT_FRACTION of a hand length (WINTER hand
-    / forearm times the subject's own forearm) beyond the wrist, along the forearm.
+    frame, x forward, y left, z up), under any name an MVNX version writes (MVN_NAME_ALIASES; where
+    a point comes under two names, this project's wins). The SMPL joints sit on the MVN joint points
+    of MVN_TO_SMPL; offsets[0] = 0, so ``trans`` is the MVN Pelvis segment position. A joint point
+    missing under every name is an InputError naming the joint and the names looked for.
+
+    A subject without the palm points (one from a live stream, whose scale packets carry only the
+    joint points, or an MVNX version 3 file, whose hands have pTopOfHand, pPinky and pBallHand but
+    no palm) gets its SMPL hand joints from Winter's proportions instead: HAND_JOINT_FRACTION of a
+    hand length (WINTER hand / forearm times the subject's own forearm) beyond the wrist, along the
+    forearm. Version 3's ball of the hand is not taken for the hand joint, though it is the subject's
+    own point: it is the heel of the hand, near the wrist, where SMPL's hand joint is mid-hand.
+    Measured on the real take's subject (shared/data/real/xsens_upperbody_take.mvnx, which has both):
+    pBallHand lies 37 mm from the wrist and 62 mm from pHandPalm; the proportions put the hand joint
+    80.5 mm out along the forearm, 20 mm from pHandPalm (which sits 80.5 mm along the hand, 18 mm
+    to its thumb side and 9 mm to its palm side).
     """
-    missing = sorted({p for _, p in MVN_TO_SMPL.values()} - points.keys())
+    named: dict[str, np.ndarray] = {}
+    for name, value in points.items():  # this project's name first, an older one only where it is alone
+        current = mvn_name(name)
+        if current == name or current not in named:
+            named[current] = value
     palms = {MVN_TO_SMPL[f"{side}_hand"][1] for side in ("left", "right")}
-    if set(missing) - palms:
-        raise InputError(f"{where}: the MVNX subject lacks the segment points {', '.join(missing)}")
-    joints = np.array([MVN_TO_BODY @ points[MVN_TO_SMPL[name][1]] if MVN_TO_SMPL[name][1] in points else np.zeros(3)
+    needed = [(joint, point) for joint, (_, point) in MVN_TO_SMPL.items() if point not in palms]
+    lacking = [f"{joint} ({' or '.join(mvn_names_of(point))})" for joint, point in needed if point not in named]
+    if lacking:
+        joint_s = "joint" if len(lacking) == 1 else "joints"
+        raise InputError(f"{where}: the MVNX subject has no segment point for the SMPL {joint_s} {', '.join(lacking)}")
+    joints = np.array([MVN_TO_BODY @ named[MVN_TO_SMPL[name][1]] if MVN_TO_SMPL[name][1] in named else np.zeros(3)
                        for name in SMPL_JOINTS])
+    from_proportions = False
     for side in ("left", "right"):
-        if MVN_TO_SMPL[f"{side}_hand"][1] in points:
+        if MVN_TO_SMPL[f"{side}_hand"][1] in named:
             continue
+        from_proportions = True
         wrist, elbow = joints[JOINT_INDEX[f"{side}_wrist"]], joints[JOINT_INDEX[f"{side}_elbow"]]
         hand = (wrist - elbow) * (WINTER["hand"] / WINTER["forearm"])  # one hand length along the forearm
         joints[JOINT_INDEX[f"{side}_hand"]] = wrist + HAND_JOINT_FRACTION * hand
-    sites = {name: (JOINT_INDEX[joint], MVN_TO_BODY @ points[point] - joints[JOINT_INDEX[joint]])
-             for name, (joint, point) in MVN_END_SITES.items() if point in points}
-    note = " (hands from proportions)" if missing else ""
+    sites = {name: (JOINT_INDEX[joint], MVN_TO_BODY @ named[point] - joints[JOINT_INDEX[joint]])
+             for name, (joint, point) in MVN_END_SITES.items() if point in named}
+    note = " (hands from proportions)" if from_proportions else ""
     return Skeleton(offsets_from_joints(joints), sites, source=f"mvnx:{where}{note}")
 
 

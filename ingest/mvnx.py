@@ -11,6 +11,24 @@ external entities). Each frame element is dropped from the tree once read, so re
 holds one frame at a time. MvnxReader(path).frames() iterates normal frames; load_mvnx(path) stacks
 them into arrays.
 
+Point offsets (every version alike once read): a point's ``pos_b`` / ``pos_s`` is its offset from the
+segment origin expressed in the segment's frame at the file's reference pose, the identity frame
+where the file has one (version 4; there every segment frame is the world's, so the offset is in the
+segment's own frame as it is) and the npose frame otherwise (version 3 files have only npose and
+tpose): world point = segment position + R(q) R(q_ref)^-1 offset on every frame. The reader
+re-expresses each offset at the identity pose, MvnxPoint.position = R(q_ref)^-1 offset (q_ref the
+segment's orientation in the reference frame), so that world point = position + R(q) MvnxPoint.position
+whatever the version; MvnxPoint.as_written keeps the file's values and MvnxFile.reference_pose says
+which frame they were in. (Which way it goes: the reference frame's own orientation must give back
+the written offset, R(q_ref) position = offset; the other way round, R(q_ref) offset, or the offset
+as written, part the parent's and the child's copy of a joint point by tens of cm on the arms of a
+version-3 take, where the npose turns the arm segments by 90 deg.) A file with neither frame keeps
+its offsets as written.
+
+Joint and point names differ between versions (version 3's jRightC7Shoulder is version 4's
+jRightT4Shoulder, its hands have no pHandPalm): this reader keeps the names as written;
+ingest.mvnx_motion reads them through body.skeleton.MVN_NAME_ALIASES.
+
 Units are the file's and the project's: metres, m/s, m/s^2, rad/s, rad/s^2, Z-up world, quaternions
 (w, x, y, z). Joint angles stay in degrees as MVN writes them (the ``_deg`` attributes; ZXY Euler
 for jointAngle, XZY for jointAngleXZY). Times: ``time_ms`` from the recording start, ``ms`` epoch ms.
@@ -27,10 +45,14 @@ import numpy as np
 from defusedxml.ElementTree import iterparse
 
 from core.errors import InputError
+from core.rotations import quat_normalize, quat_to_matrix
 
 NAMESPACE = "http://www.xsens.com/mvn/mvnx"
 SPECIAL_FRAME_TYPES = ("identity", "tpose", "tpose-isb", "npose")
 SUPPORTED_VERSIONS = ("3", "4")
+# Special frames whose segment frames a file's point offsets are written in, in order of preference
+# (module docstring): version 4 files have an identity frame, version 3 files only npose and tpose.
+REFERENCE_POSES = ("identity", "npose")
 
 # Per-frame fields: XML tag -> (attribute of MvnxFrame, values per row, what the rows are).
 # Rows: "segment" (segmentCount), "sensor" (sensorCount), "joint" (jointCount), "ergo"
@@ -63,8 +85,15 @@ def _local(tag: str) -> str:
 
 @dataclass(frozen=True)
 class MvnxPoint:
+    """A segment point. ``position``: its offset (3,) m from the segment origin in the segment's own
+    frame, the frame the file's orientations turn (world point = segment position + R(q) position on
+    every frame), the same meaning in every MVNX version. ``as_written``: the file's pos_b / pos_s, in
+    the segment's frame at the file's reference pose (MvnxFile.reference_pose; equal to ``position``
+    where that is the identity frame); None for a point made in code."""
+
     label: str
-    position: np.ndarray  # (3,) m, in the segment frame
+    position: np.ndarray
+    as_written: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -161,6 +190,7 @@ class MvnxFile:
     comment: str
     subject: MvnxSubject
     special_frames: Mapping[str, MvnxFrame]  # by type
+    reference_pose: str | None = None  # the special frame the point offsets were written in (REFERENCE_POSES)
 
 
 @dataclass(frozen=True)
@@ -327,8 +357,35 @@ class MvnxReader:
         special = {kind: self._check(frame) for kind, frame in special.items()}
         if self._first_normal is not None:
             self._first_normal = self._check(self._first_normal)
+        reference = next((kind for kind in REFERENCE_POSES if kind in special), None)
+        if reference is not None:
+            subject = replace(subject, segments=self._at_identity(subject.segments, special[reference]))
         return MvnxFile(self.path, version, mvn_attrs.get("version", ""), mvn_attrs.get("build", ""), comment,
-                        subject, special)
+                        subject, special, reference)
+
+    def _at_identity(self, segments: tuple[MvnxSegment, ...], reference: MvnxFrame) -> tuple[MvnxSegment, ...]:
+        """The segments with every point offset re-expressed at the identity pose: R(q_ref)^-1 offset,
+        q_ref the segment's orientation in the reference frame (module docstring). Segments pair with
+        the frame's orientation rows in file order, as they do in every frame."""
+        if reference.orientation is None:
+            if reference.type == "identity":  # every segment frame is the world's there by definition
+                return segments
+            raise InputError(f"{self.path}: the {reference.type} frame has no orientation, so the segment point "
+                             f"offsets written in its segment frames cannot be placed on the segments")
+        if reference.orientation.shape[0] != len(segments):
+            raise InputError(f"{self.path}: the {reference.type} frame has {reference.orientation.shape[0]} segment "
+                             f"orientations for {len(segments)} segments, so the point offsets written in its "
+                             f"segment frames cannot be placed on the segments")
+        rotations = quat_to_matrix(quat_normalize(reference.orientation))  # (S, 3, 3) segment -> world
+        out = []
+        for segment, rotation in zip(segments, rotations):
+            points = []
+            for point in segment.points:
+                position = rotation.T @ point.as_written  # R^-1 = R^T
+                position.setflags(write=False)
+                points.append(replace(point, position=position))
+            out.append(replace(segment, points=tuple(points)))
+        return tuple(out)
 
     def _finish_frame(self, start: Element, depth_path: list[str]) -> MvnxFrame:
         depth = len(depth_path)
@@ -365,7 +422,8 @@ class MvnxReader:
             if pos.shape != (3,):
                 raise InputError(f"{self.path}: point {label!r} of segment {elem.get('label')!r} has "
                                  f"{pos.size} values, not 3")
-            points.append(MvnxPoint(label, pos))
+            pos.setflags(write=False)
+            points.append(MvnxPoint(label, pos, pos))
         return MvnxSegment(elem.get("label", ""), _int(elem.get("id", "0"), self.path, "segment id"), tuple(points))
 
     def _frame(self, elem: Element) -> MvnxFrame:

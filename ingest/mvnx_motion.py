@@ -4,6 +4,11 @@ contacts and joint angles, and MVN's own BVH export of a take.
 The maths is body/'s (body.skeleton.skeleton_from_mvn_points, body.retarget.motion_from_mvn_segments,
 body.mvn's joint-angle conventions and MVN rig); this module reads what it needs out of an
 ingest.mvnx.MvnxTake and names the file in its errors.
+
+Every MVNX version: the point offsets come re-expressed at the identity pose from ingest.mvnx
+(MvnxPoint.position, whatever the file's reference pose), and joint and point names are read
+through body.skeleton.mvn_name (MVN_NAME_ALIASES, the one alias table), so a version 3 file's
+T8/jRightC7Shoulder is found where the tables say T8/jRightT4Shoulder.
 """
 from __future__ import annotations
 
@@ -21,7 +26,7 @@ from body.mvn import (
 )
 from body.retarget import motion_from_mvn_segments
 from body.rig import Bvh, BvhJoint
-from body.skeleton import Skeleton, skeleton_from_mvn_points
+from body.skeleton import Skeleton, mvn_name, skeleton_from_mvn_points
 from core.conventions import FOOT_CONTACTS, MVN_SEGMENTS
 from core.errors import InputError
 from core.rotations import quat_change_basis, quat_conjugate, quat_multiply, quat_normalize
@@ -36,11 +41,26 @@ MVN_NO_LEG_CONFIGURATIONS = frozenset({"UpperBody", "UpperBodyNoHands", "UpperBo
 
 
 # ---- the subject's skeleton ---------------------------------------------------------------------
+def segment_point(segment, label: str):
+    """The MvnxPoint of an MvnxSegment named ``label`` under any MVNX version's name (mvn_name), or
+    None where the segment has none."""
+    wanted = mvn_name(label)
+    return next((p for p in segment.points if p.label == label), None) or next(
+        (p for p in segment.points if mvn_name(p.label) == wanted), None)
+
+
 def mvn_identity_points(subject) -> dict[str, np.ndarray]:
     """Every "Segment/point" of an MVNX subject at the identity pose (all segment frames = world),
-    in MVN's frame (x forward, y left, z up), metres, the Pelvis origin at zero.
+    in MVN's frame (x forward, y left, z up), metres, the Pelvis origin at zero. Keys use this
+    project's names (body.skeleton.mvn_name: version 3's T8/jRightC7Shoulder comes as
+    T8/jRightT4Shoulder).
 
-    Segment origins follow the joint list: child origin = parent origin + parent point - child point.
+    Segment origins follow the joint list: child origin = parent origin + parent point - child point,
+    with the points' offsets at the identity pose (MvnxPoint.position, which ingest.mvnx has
+    re-expressed from the file's reference pose: the identity frame in version 4, the npose frame in
+    version 3). A joint whose connector names a point its segment lacks places nothing; the points
+    of segments that no joint reaches are left out, and skeleton_from_mvn_points names the SMPL
+    joints that then have no point.
     """
     segments = {s.label: s for s in subject.segments}
     where = getattr(subject, "label", "") or "MVNX subject"
@@ -51,20 +71,23 @@ def mvn_identity_points(subject) -> dict[str, np.ndarray]:
     while pending:
         progress = False
         for joint in list(pending):
-            (seg1, pt1), (seg2, pt2) = (c.split("/", 1) for c in (joint.connector1, joint.connector2))
+            (seg1, pt1), (seg2, pt2) = (c.split("/", 1) if "/" in c else (c, "") for c in
+                                        (joint.connector1, joint.connector2))
             if seg1 in origin and seg2 in segments and seg1 in segments:
-                origin[seg2] = origin[seg1] + segments[seg1].point(pt1).position - segments[seg2].point(pt2).position
+                parent, child = segment_point(segments[seg1], pt1), segment_point(segments[seg2], pt2)
                 pending.remove(joint)
-                progress = True
+                if parent is not None and child is not None:
+                    origin[seg2] = origin[seg1] + parent.position - child.position
+                    progress = True
         if not progress:
             break
-    return {f"{label}/{p.label}": origin[label] + p.position
+    return {mvn_name(f"{label}/{p.label}"): origin[label] + p.position
             for label, seg in segments.items() if label in origin for p in seg.points}
 
 
 def skeleton_from_mvnx(take) -> Skeleton:
-    """The exact Xsens skeleton of an MVNX subject (an MvnxTake or MvnxFile), as SMPL offsets
-    (body.skeleton.skeleton_from_mvn_points on the subject's identity-pose points)."""
+    """The exact Xsens skeleton of an MVNX subject (an MvnxTake or MvnxFile of any version), as SMPL
+    offsets (body.skeleton.skeleton_from_mvn_points on the subject's identity-pose points)."""
     file = getattr(take, "file", take)
     return skeleton_from_mvn_points(mvn_identity_points(file.subject), str(file.path))
 
@@ -79,10 +102,11 @@ def motion_from_mvnx(take, skeleton: Skeleton | None = None) -> Motion:
         raise InputError(f"{file.path}: the subject lacks the MVN segments {', '.join(missing)}")
     sk = skeleton_from_mvnx(take) if skeleton is None else skeleton
     columns = [labels.index(s) for s in MVN_SEGMENTS]
-    contacts = take.arrays.get("foot_contacts")
+    # MVN's own contacts where they mean something; an UpperBody take's constant 1 is "unknown"
+    contacts = contacts_from_mvnx(take)
     return motion_from_mvn_segments(take.orientation[:, columns], take.position[:, labels.index("Pelvis")],
                                     take.time_ms / 1000.0, sk, frame_rate=file.subject.frame_rate,
-                                    foot_contacts=None if contacts is None else contacts > 0.5,
+                                    foot_contacts=contacts, contact_source="mvnx" if contacts is not None else "",
                                     source=f"mvnx:{file.path}")
 
 
@@ -111,7 +135,7 @@ def contacts_from_mvnx(take) -> np.ndarray | None:
 
 # ---- joint angles -------------------------------------------------------------------------------
 def joint_segments(file: MvnxFile) -> list[tuple[str, int, int]]:
-    """(joint label, parent segment index, child segment index) for each joint of the subject."""
+    """(joint label as written, parent segment index, child segment index) for each joint of the subject."""
     labels = file.subject.segment_labels
     out = []
     for joint in file.subject.joints:
@@ -129,7 +153,10 @@ def joint_angles(take: MvnxTake, *, sequence: str = "ZXY") -> np.ndarray:
     """MVN's joint angles of a take, (T, J, 3) degrees about joint (x, y, z), joints in file order
     (body.mvn.joint_angles_from_orientations with the file's tpose and tpose-isb frames).
 
-    sequence "ZXY" reproduces MVNX ``jointAngle``, "XZY" ``jointAngleXZY``.
+    sequence "ZXY" reproduces MVNX ``jointAngle``, "XZY" ``jointAngleXZY``. Joint labels of any
+    version get their signs (body.mvn.JOINT_ANGLE_SIGNS through mvn_name: jRightC7Shoulder's are
+    jRightT4Shoulder's). A file without tpose-isb (version 3 has only npose and tpose) uses the
+    segment frames as they are, which on the arms are not MVN's ISB frames.
     """
     special = take.file.special_frames
     tpose = special["tpose"].orientation if "tpose" in special else None
@@ -145,10 +172,10 @@ def _segment_lookup(file: MvnxFile):
     def point(segment: str, label: str) -> np.ndarray:
         if segment not in segments:
             raise InputError(f"{file.path}: the MVN rig needs segment {segment!r}, which the subject lacks")
-        try:
-            return segments[segment].point(label).position
-        except KeyError:
-            raise InputError(f"{file.path}: segment {segment!r} has no point {label!r}") from None
+        found = segment_point(segments[segment], label)
+        if found is None:
+            raise InputError(f"{file.path}: segment {segment!r} has no point {label!r}")
+        return found.position  # at the identity pose, the BVH rest pose
 
     return point
 
@@ -157,7 +184,8 @@ def rig_offsets(file: MvnxFile) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Joint offsets (J, 3) and End Site offsets in BVH axes and cm, from the subject's segment points.
 
     A joint's offset is the point of its parent segment named after the MVNX joint connecting the
-    two segments (e.g. Pelvis/jL5S1 for Chest); the root's offset is zero.
+    two segments (e.g. Pelvis/jL5S1 for Chest, T8/jRightT4Shoulder or version 3's T8/jRightC7Shoulder
+    for RightCollar), at the identity pose; the root's offset is zero.
     """
     point = _segment_lookup(file)
     by_child = {j.connector2.split("/")[0]: j for j in file.subject.joints}
