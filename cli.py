@@ -33,6 +33,8 @@ EXAMPLES = {
                "  python cli.py convert take.mvnx take.bvh --rig mvn\n"
                "  python cli.py convert take.npz take.bvh --rig smpl --unit m --up z --fps 30\n"
                "  python cli.py convert mocap.bvh mocap.npz --map cmu\n"
+               "  python cli.py convert 14_27.bvh 14_27.npz --height 1.70\n"
+               "  python cli.py convert take.bvh take.npz --unit m --first-frame rest\n"
                "  python cli.py convert amass_seq.npz seq.bvh --rig mvn\n"
                "  python cli.py convert session.mcap session.npz\n"
                "  python cli.py convert session.mcap take.npz --as motion\n"
@@ -109,9 +111,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--skeleton", metavar="height:1.75|mvnx|smpl:PATH",
                    help="the SMPL skeleton of a Motion: from body height, the MVNX segment points, or an SMPL model file")
     p.add_argument("--fps", type=float, metavar="N", help="resample the Motion (slerp for rotations)")
-    p.add_argument("--map", metavar="PRESET|FILE.json", help="BVH joint names -> SMPL joints: a preset (xsens, cmu, smpl) or a JSON map")
+    p.add_argument("--map", metavar="PRESET|FILE.json",
+                   help="BVH joint names -> SMPL joints: a preset (xsens, smpl, cmu: whichever CMU release fits the file, "
+                        "cmu-motionbuilder, cmu-daz) or a JSON map (default: the preset that fits the joint names)")
     p.add_argument("--euler-order", default="ZXY", metavar="ORDER", help="to an SMPL-rig .bvh: the rotation channel order (default ZXY)")
-    p.add_argument("--unit", choices=("cm", "m"), default="cm", help="to an SMPL-rig .bvh: length unit (default cm)")
+    p.add_argument("--unit", metavar="cm|m|cmu|SCALE",
+                   help="a BVH's length unit: cm, m, cmu (CMU's 1/0.45 inch) or SCALE metres per unit. From a .bvh: the "
+                        "input's (default: cmu for the CMU MotionBuilder-friendly release, else cm or m guessed from the "
+                        "figure's size, and the Motion's source says so); otherwise: the SMPL-rig .bvh written (default cm); "
+                        ".bvh to .bvh: IN:OUT gives both")
+    p.add_argument("--height", type=float, metavar="METRES",
+                   help="from a .bvh: scale the rig so that its rest figure (head top to the lowest foot point) stands this tall, "
+                        "instead of --unit")
+    p.add_argument("--first-frame", choices=("auto", "rest", "motion"),
+                   help="from a .bvh: frame 0 is the rest pose (left out of the Motion, the rig's T-pose for the alignment) or "
+                        "motion; auto (default): rest for the CMU MotionBuilder-friendly release's added T-pose, else motion")
     p.add_argument("--up", choices=("y", "z"), default="y", help="to an SMPL-rig .bvh: up axis (default y)")
     p.add_argument("--device-id", metavar="NAME", help="session to .mvnx or a Motion: which xsens-mvn device (a Motion: instead of the calibrated trackers)")
     p.add_argument("--character", type=int, metavar="N", help="session to .mvnx or a Motion: which MVN character (when the stream has several)")

@@ -53,7 +53,7 @@ runner-up peaks (``candidates``) for the report.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from itertools import pairwise
 
 import numpy as np
@@ -102,6 +102,10 @@ DRIFT_AGREEMENT_S = 0.010  # a window further than this from the fitted line dis
 MIN_WINDOW_CONFIDENCE = 0.2  # a window whose own peak is weaker than this does not vote
 MAX_DRIFT = 2e-3  # 2000 ppm: far beyond any quartz clock; a larger fitted slope is an artefact
 REFINE_SEARCH_S = 0.1  # the final, drift-corrected pass searches +-this around the line's offset
+COARSE_MIN_S = 120.0  # takes this long are searched coarse to fine (shorter ones on the fine grid only)
+COARSE_GRID_HZ = 50.0  # the coarse grid: 20 ms steps, each peak refined by its parabola
+LONG_GRID_HZ = 100.0  # the fine grid of a long take (its offset is determined over many movements)
+FINE_SEARCH_S = 0.25  # the fine search around the coarse peak
 
 
 @dataclass(frozen=True)
@@ -541,15 +545,27 @@ def estimate_time_sync(imu_time, imu_local_rotations, fit_time, fit_local_rotati
     if hi < lo:
         raise no_overlap
     span = max(imu_t[-1] - imu_t[0], kin_t[-1] - kin_t[0])
-    rate = float(grid_hz) if grid_hz is not None else min(DEFAULT_GRID_HZ, MAX_GRID_SAMPLES / span)
+    default = DEFAULT_GRID_HZ if span < COARSE_MIN_S else LONG_GRID_HZ
+    rate = float(grid_hz) if grid_hz is not None else min(default, MAX_GRID_SAMPLES / span)
     if not np.isfinite(rate) or rate <= 0:
         raise UsageError(f"grid_hz must be positive, not {grid_hz}")
     step = 1.0 / rate
     min_count = int(np.ceil(min_overlap / step))
 
-    peak = _search(imu_t, imu_x, kin_t, kin_x, lo, hi, step, min_count)
+    # a long take is searched coarse to fine: the whole lag range on a COARSE_GRID_HZ grid (the
+    # low-passed signals hold nothing above a few Hz), then the fine grid around the coarse peak; its
+    # runner-up peaks and their margin stay the coarse search's, which saw the whole range
+    coarse = step
+    if span >= COARSE_MIN_S and step < 1.0 / COARSE_GRID_HZ:
+        coarse = 1.0 / COARSE_GRID_HZ
+    peak = _search(imu_t, imu_x, kin_t, kin_x, lo, hi, coarse, int(np.ceil(min_overlap / coarse)))
     if peak is None:
         raise no_overlap
+    if coarse > step:
+        fine = _search(imu_t, imu_x, kin_t, kin_x, max(lo, peak.offset_s - FINE_SEARCH_S),
+                       min(hi, peak.offset_s + FINE_SEARCH_S), step, min_count)
+        if fine is not None and not fine.on_border:
+            peak = replace(fine, rho2=peak.rho2, candidates=peak.candidates, on_border=peak.on_border)
     offset = peak.offset_s
     o0, o1 = max(imu_t[0], kin_t[0] - offset), min(imu_t[-1], kin_t[-1] - offset)
     reference = 0.5 * (o0 + o1)
@@ -559,8 +575,8 @@ def estimate_time_sync(imu_time, imu_local_rotations, fit_time, fit_local_rotati
         edges = np.linspace(o0, o1, count + 1)
         centres, offsets = [], []
         for w0, w1 in pairwise(edges):
-            p = _search(imu_t, imu_x, kin_t, kin_x, offset - DRIFT_SEARCH_S, offset + DRIFT_SEARCH_S, step,
-                        int(np.ceil(OVERLAP_FRACTION * (w1 - w0) / step)), span=(w0, w1))
+            p = _search(imu_t, imu_x, kin_t, kin_x, offset - DRIFT_SEARCH_S, offset + DRIFT_SEARCH_S, coarse,
+                        int(np.ceil(OVERLAP_FRACTION * (w1 - w0) / coarse)), span=(w0, w1))
             if p is not None and p.confidence >= MIN_WINDOW_CONFIDENCE:
                 centres.append(0.5 * (w0 + w1))
                 offsets.append(p.offset_s)
@@ -576,7 +592,7 @@ def estimate_time_sync(imu_time, imu_local_rotations, fit_time, fit_local_rotati
                     provisional = TimeSync(float(off), drift, reference, 0.0, 0.0, "cross-correlation")
                     mapped = provisional.to_imu(kin_t) + off
                     p = _search(imu_t, imu_x, mapped, kin_x, off - REFINE_SEARCH_S, off + REFINE_SEARCH_S,
-                                step, min_count)
+                                coarse, int(np.ceil(min_overlap / coarse)))
                     offset = off if p is None or p.on_border else off + (p.offset_s - off) * (1.0 + drift)
                     rho1 = rho1 if p is None else max(rho1, p.rho1)
     confidence = _confidence(rho1, peak.rho2, peak.on_border, peak.uncertainty_s)

@@ -2,7 +2,8 @@
 as .npz, .bvh (any rig) or .csv, joint-map files and --skeleton specs.
 
 A Motion is made from an MVNX take (skeleton: its segment points by default), a BVH (joint-name
-map: a preset by the file's joint names, or ``joint_map``), a Motion npz, an AMASS npz or SMPL fits
+map: a preset by the file's joint names, or ``joint_map``; unit, standing height and what frame 0
+is as ``read_bvh_motion`` and body.retarget.bvh_reading say), a Motion npz, an AMASS npz or SMPL fits
 (default skeleton: a 1.75 m body; ``smpl:PATH`` uses the model with the file's betas, the subject's
 own), or a session:
 - with a stored calibration (``cli.py calibrate``): its loose trackers
@@ -33,7 +34,7 @@ from pathlib import Path
 
 from body.motion import REQUIRED_KEYS as MOTION_KEYS
 from body.motion import Motion, load_motion, save_motion
-from body.retarget import PRESET_MAPS, resolve_joint_map
+from body.retarget import PRESETS, resolve_joint_map
 from core.errors import InputError, UsageError
 
 MOTION_OUTPUTS = (".npz", ".bvh", ".csv")
@@ -136,16 +137,17 @@ def _default_body_skeleton(session=None):
 
 
 def load_joint_map(spec, bvh=None) -> dict[str, str]:
-    """A {bvh_name: smpl_name} map from a preset name ("smpl", "xsens", "cmu"), a JSON file of that
+    """A {bvh_name: smpl_name} map from a preset name (body.retarget.PRESETS: "smpl", "xsens", "cmu"
+    - whichever CMU release fits ``bvh`` -, "cmu-motionbuilder", "cmu-daz"), a JSON file of that
     object, a mapping, or None (the preset that fits ``bvh``'s joint names): body.retarget.
     resolve_joint_map after reading the file."""
-    if spec is None or isinstance(spec, Mapping) or str(spec) in PRESET_MAPS:
+    if spec is None or isinstance(spec, Mapping) or str(spec) in PRESETS:
         return resolve_joint_map(spec, bvh)
     path = Path(spec)
     try:
         mapping = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise UsageError(f"{path}: no such joint map file (presets: {', '.join(PRESET_MAPS)})") from None
+        raise UsageError(f"{path}: no such joint map file (presets: {', '.join(PRESETS)})") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise InputError(f"{path}: not a JSON joint map ({exc})") from None
     if not isinstance(mapping, dict):
@@ -153,27 +155,27 @@ def load_joint_map(spec, bvh=None) -> dict[str, str]:
     return resolve_joint_map(mapping, bvh, where=str(path))
 
 
-def read_motion(source: Path, skeleton=None, joint_map=None) -> Motion:
+def read_motion(source: Path, skeleton=None, joint_map=None, **bvh_options) -> Motion:
     """A Motion from an .mvnx, .bvh, Motion .npz, AMASS .npz or SMPL fits (folder or .npz).
 
     ``skeleton``: a Skeleton, a SkeletonSpec (built with the file's betas for AMASS and fits) or None
-    (the source's own: MVNX segment points, the BVH rig, the Motion's; 1.75 m for AMASS and fits)."""
+    (the source's own: MVNX segment points, the BVH rig, the Motion's; 1.75 m for AMASS and fits).
+    A BVH takes ``joint_map`` and ``bvh_options`` as ``read_bvh_motion``; other inputs refuse them."""
     source = Path(source)
     kind = input_kind(source)
     spec = skeleton if isinstance(skeleton, SkeletonSpec) else None
     if spec is not None and spec.kind == "mvnx" and kind != "mvnx":
         raise UsageError("--skeleton mvnx needs an .mvnx input (the MVNX subject's segment points)")
+    given = sorted(k for k, v in bvh_options.items() if v is not None)
+    if kind != "bvh" and given:
+        raise UsageError(f"{', '.join(given)} {'applies' if len(given) == 1 else 'apply'} to a BVH input only")
     if kind == "mvnx":
         from ingest.mvnx import load_mvnx
         from ingest.mvnx_motion import motion_from_mvnx
 
         return motion_from_mvnx(load_mvnx(source), spec.build() if spec else skeleton)
     if kind == "bvh":
-        from body.retarget import motion_from_bvh
-        from ingest.bvh import read_bvh
-
-        bvh = read_bvh(source)
-        return motion_from_bvh(bvh, load_joint_map(joint_map, bvh), spec.build() if spec else skeleton, where=str(source))
+        return read_bvh_motion(source, skeleton, joint_map, **bvh_options)[0]
     if kind == "amass":
         from ingest.amass import load_amass
 
@@ -190,6 +192,37 @@ def read_motion(source: Path, skeleton=None, joint_map=None) -> Motion:
                              "session) or written to .bvh")
         return load_motion(source)
     raise UsageError(f"{source}: a {kind} input does not make a Motion")
+
+
+def read_bvh_motion(source: Path, skeleton=None, joint_map=None, *, unit: str | float | None = None,
+                    height_m: float | None = None, first_frame: str | None = None) -> tuple[Motion, dict]:
+    """A BVH as a Motion on the SMPL skeleton, and what the reading decided (body.retarget.BvhReading.
+    summary: release, map, unit and where it came from, standing height, what frame 0 is).
+
+    joint_map: a preset, a JSON map file or a mapping (None: the preset that fits the joint names);
+    unit: the file's length unit, "cm", "m", "cmu" or metres per unit (None: a recognised release's
+    own, else guessed cm or m from the figure's size, which the Motion's source then says); height_m:
+    scale the rig so that its rest figure stands this tall instead; first_frame: "rest", "motion" or
+    None / "auto" (the CMU MotionBuilder-friendly release's T-pose frame 0 is the rest pose, dropped).
+    skeleton: a Skeleton, a SkeletonSpec or None (the rig's own rest positions)."""
+    from dataclasses import replace
+
+    from body.retarget import bvh_reading, motion_from_bvh_reading
+    from ingest.bvh import read_bvh
+
+    source = Path(source)
+    spec = skeleton if isinstance(skeleton, SkeletonSpec) else None
+    if spec is not None and spec.kind == "mvnx":
+        raise UsageError("--skeleton mvnx needs an .mvnx input (the MVNX subject's segment points)")
+    bvh = read_bvh(source)
+    where = str(source)
+    preset = joint_map is None or (isinstance(joint_map, str) and joint_map in PRESETS)
+    reading = bvh_reading(bvh, joint_map if preset else load_joint_map(joint_map, bvh), scale=unit,
+                          height_m=height_m, first_frame=first_frame or "auto", where=where)
+    if not preset and not isinstance(joint_map, Mapping):
+        reading = replace(reading, map_name=str(joint_map))  # the map file's name, not "given"
+    motion = motion_from_bvh_reading(bvh, reading, spec.build() if spec else skeleton, where=where)
+    return motion, {"frames": motion.frame_count, **reading.summary()}
 
 
 def motion_from_session(source: Path, *, skeleton: SkeletonSpec | None = None, fps: float | None = None,
@@ -258,5 +291,5 @@ def write_motion(motion: Motion, target: Path, *, rig: str | None, skeleton, eul
     return {"rig": name, "joints": len(bvh.joints), "frames": bvh.frame_count}
 
 
-__all__ = ["SkeletonSpec", "input_kind", "load_joint_map", "motion_from_session", "read_motion", "skeleton_spec",
-           "write_motion"]
+__all__ = ["SkeletonSpec", "input_kind", "load_joint_map", "motion_from_session", "read_bvh_motion", "read_motion",
+           "skeleton_spec", "write_motion"]

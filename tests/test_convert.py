@@ -50,7 +50,8 @@ def test_mvnx_to_motion_npz_joints_are_the_mvnx_joint_points_within_1cm(real_dat
         i = MVN_SEGMENTS.index(seg)
         expected = take.position[:, i] + np.einsum("tij,j->ti", rot[:, i], segments[seg].point(point).position)
         assert np.linalg.norm(m.joints[:, j] - expected, axis=-1).max() < 0.01, name
-    assert m.foot_contacts.all()  # the UpperBody take's contacts are constant 1 (README)
+    # the UpperBody take writes a constant 1 for its contacts: "unknown", so none are carried over
+    assert not m.contacts_known and not m.foot_contacts.any()
 
 
 def test_mvnx_to_bvh_keeps_the_mvn_rig_by_default_and_writes_smpl_on_request(real_data, tmp_path):
