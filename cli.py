@@ -142,6 +142,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--online", action="store_true", help="the causal fixed-lag smoother instead of the offline optimisation")
     p.add_argument("--lag", type=float, default=0.1, metavar="SECONDS", help="with --online: the fixed lag (default 0.1)")
     p.add_argument("--offset", type=float, metavar="SECONDS", help="kinect_time = imu_time + SECONDS: skip the time estimation")
+    p.add_argument("--min-confidence", type=float, metavar="C",
+                   help="the time sync's confidence below which fuse stops (default 0.94, calibrated on benchmarks/sync.py)")
     p.add_argument("--skeleton", metavar="SPEC", help="the body: height:1.75, mvnx or smpl:PATH (default: the inertial input's own)")
     p.add_argument("--fps", type=float, metavar="N", help="the output rate (default: the inertial rate)")
     p.add_argument("--full-rotation", action="store_true", help="align the inertial world with a full 3-D rotation, not yaw only")

@@ -43,13 +43,16 @@ def read_inertial(path: Path, skeleton_spec: str | None):
 def run_fuse(imu_path: Path, fits_path: Path, out: Path, report_path: Path, *, chair: Path | None = None,
              chair_poses: Path | None = None, online: bool = False, offset_s: float | None = None,
              skeleton: str | None = None, fps: float | None = None, lag_s: float = 0.1, plots: bool = True,
-             progress: bool = True, yaw_only: bool = True, weights: dict | None = None) -> dict:
+             progress: bool = True, yaw_only: bool = True, weights: dict | None = None,
+             min_confidence: float | None = None) -> dict:
     if out.suffix.lower() != ".npz":
         raise UsageError(f"--out {out}: the fused Motion is written as .npz")
     if report_path.suffix.lower() != ".json":
         raise UsageError(f"--report {report_path}: the report is written as .json")
     if lag_s <= 0:
         raise UsageError(f"--lag must be positive, not {lag_s}")
+    if min_confidence is not None and not 0.0 <= min_confidence <= 1.0:
+        raise UsageError(f"--min-confidence must be between 0 and 1, not {min_confidence}")
     imu = read_inertial(Path(imu_path), skeleton)
     fits = load_fits(fits_path)
     poses = points = None
@@ -58,7 +61,7 @@ def run_fuse(imu_path: Path, fits_path: Path, out: Path, report_path: Path, *, c
     if chair is not None:
         points = load_chair_mesh(chair)
     options = fuse_options(online=online, offset_s=offset_s, fps=fps, lag_s=lag_s, yaw_only=yaw_only,
-                           weights=weights or {})
+                           min_sync_confidence=min_confidence, weights=weights or {})
     bar = None
     callback = None
     if progress:
@@ -120,6 +123,7 @@ def run(args) -> int:
     weights = key_floats(args.weight, "--weight")
     summary = run_fuse(args.imu, args.fits, args.out, args.report, chair=args.chair, chair_poses=args.chair_poses,
                        online=args.online, offset_s=args.offset, skeleton=args.skeleton, fps=args.fps,
-                       lag_s=args.lag, plots=not args.no_plots, yaw_only=not args.full_rotation, weights=weights)
+                       lag_s=args.lag, plots=not args.no_plots, yaw_only=not args.full_rotation, weights=weights,
+                       min_confidence=args.min_confidence)
     print(json.dumps(summary, indent=2))
     return 0

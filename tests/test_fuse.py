@@ -14,6 +14,7 @@ from core.errors import InputError
 from core.rotations import matrix_to_quat, quat_from_axis_angle, quat_multiply, quat_to_axis_angle
 from fusion.align import yaw_matrix
 from fusion.fuse import FuseOptions, fuse
+from ingest.smpl_fits import save_fit_npz
 from tests.conftest import ROOT
 
 SKELETON = skeleton_from_height(1.75)
@@ -188,6 +189,22 @@ def test_fuse_job_with_a_missing_fits_file_exits_2_and_writes_nothing(tmp_path):
                           "--report", str(tmp_path / "f.json")], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert run.returncode == 2 and "nothing.npz" in run.stderr
     assert not (tmp_path / "f.npz").exists() and not (tmp_path / "f.json").exists()
+
+
+def test_fuse_job_with_an_unsure_sync_exits_2_naming_the_offset_and_writes_nothing(tmp_path):
+    imu, _, _ = inputs(12.0, seed=0)
+    _, fits, _ = inputs(12.0, seed=5)  # another motion: the sync cannot be sure
+    save_motion(imu, tmp_path / "imu.npz")
+    save_fit_npz(fits, tmp_path / "fits.npz")
+    command = [sys.executable, str(ROOT / "cli.py"), "fuse", "--imu", str(tmp_path / "imu.npz"), "--fits",
+               str(tmp_path / "fits.npz"), "--out", str(tmp_path / "f.npz"), "--report", str(tmp_path / "f.json"),
+               "--no-plots"]
+    run = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert run.returncode == 2 and "--offset" in run.stderr and "confidence" in run.stderr
+    assert len(run.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "f.npz").exists() and not (tmp_path / "f.json").exists()
+    run = subprocess.run(command + ["--min-confidence", "0"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert run.returncode == 0, run.stderr  # a guess taken on purpose
 
 
 def test_the_demo_capture_fuses_closer_to_its_truth_than_either_input(tmp_path):
