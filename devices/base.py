@@ -16,6 +16,7 @@ import logging
 from collections import Counter
 from typing import ClassVar, Literal, Protocol, Union
 
+from core.errors import UsageError
 from core.samples import DeviceMessage, Sample
 
 Framing = Literal["stream", "datagram", "report"]
@@ -29,57 +30,149 @@ class ErrorCounts(Counter):
 
     def count(self, kind: str, detail: str = "", n: int = 1) -> None:  # type: ignore[override]
         self[kind] += n
-        if self[kind] <= 3 or self[kind] % 1000 == 0:  # first few and then every 1000th, not a flood
+        if _worth_logging(self[kind]):
             log.debug("decode error %s (#%d) %s", kind, self[kind], detail)
 
 
-class SequenceTracker:
-    """Unwraps a device counter that wraps at ``modulus`` and counts gaps and duplicates.
+def _worth_logging(n: int) -> bool:
+    """The first few of a kind and then every 1000th: a flood of one fault never buries the log."""
+    return n <= 3 or n % 1000 == 0
 
-    observe(raw) returns the unwrapped counter, or None for a duplicate (or a stale, reordered
-    packet) that should not be emitted again. A jump forward counts one gap and ``missing`` the
-    samples skipped. A jump backwards by more than half the modulus range is a wrap; a small
-    backwards step is a stale packet.
+
+# Stale packets in a row, each following the one before, that mean a serial device's counter started
+# again (the device was reset or re-entered measurement). A serial line neither reorders nor repeats
+# blocks, so a stale packet there is a corrupted counter that passed the checksum or a restart; three
+# in a row that count on from each other are a restart. Datagram kinds, whose packets do arrive late,
+# do not use it.
+COUNTER_RESTART_RUN = 3
+
+
+class SequenceTracker:
+    """Unwraps a device counter that wraps at ``modulus`` and counts gaps, duplicates and stale packets.
+
+    observe(raw) returns the unwrapped counter, or None for a packet that must not be emitted:
+
+    - a duplicate (the same counter as the last packet emitted): counted in ``duplicates``; its
+      sample was already emitted once, so emitting it again would double it;
+    - a stale packet (older than the last one emitted: reordered on the network, or a corrupted
+      counter): counted in ``stale``; emitting it would put the stream out of order.
+
+    A jump forward counts one gap and ``missing`` the samples skipped. A jump backwards by more than
+    half the modulus range is a wrap; a smaller backwards step is stale. Duplicates and stale
+    packets are logged at debug level (the first few, then every 1000th, as ErrorCounts does), and
+    a decoder reports them beside ``gaps`` (DecoderBase.duplicates / .stale), so none vanishes
+    without a count.
+
+    A counter that starts again (a device reset) would make every later packet stale until it
+    caught up with the old numbering: with ``restart_after`` = n, n stale packets in a row that
+    each follow the one before are taken as a restart. The n-th is emitted, counted in
+    ``restarts`` (and as error "counter_restart" in ``errors`` when given, logged at info level),
+    and the counter goes on from the last emitted value, so Sample.counter keeps increasing; the
+    n - 1 packets before it were counted stale and not emitted (their place was not known yet).
+    None (the default) never restarts: for datagram transports, where late packets are normal.
+
+    Codecs whose packets carry no counter but a clock (WitMotion's board time) judge repeats
+    themselves and report them with count_duplicate() and count_stale().
     """
 
-    def __init__(self, modulus: int | None = None, step: int = 1) -> None:
+    def __init__(self, modulus: int | None = None, step: int = 1, *, restart_after: int | None = None,
+                 errors: ErrorCounts | None = None, label: str = "") -> None:
+        if restart_after is not None and restart_after < 1:
+            raise UsageError(f"restart_after must be at least 1 or None, got {restart_after}")
         self.modulus = modulus
         self.step = step
+        self.restart_after = restart_after
+        self.errors = errors
+        self.label = label
         self.last: int | None = None
         self.gaps = 0
         self.missing = 0
         self.duplicates = 0
         self.stale = 0
+        self.restarts = 0
+        self._offset = 0  # emitted value = the device's unwrapped numbering + _offset (moved by a restart)
+        self._run = 0  # stale packets in a row, each following the one before (a restarted counter?)
+        self._run_last = 0  # the raw counter of the latest of them
 
     def reset(self) -> None:
+        """Forget the numbering: the next packet is taken as it comes (a handshake restarts it)."""
         self.last = None
+        self._offset = 0
+        self._run = 0
+
+    def counts(self) -> dict[str, int]:
+        """JSON-ready: gaps, missing, duplicates, stale, restarts."""
+        return {"gaps": self.gaps, "missing": self.missing, "duplicates": self.duplicates,
+                "stale": self.stale, "restarts": self.restarts}
+
+    def count_duplicate(self, detail: str = "") -> None:
+        """Count (and log) a packet repeating the last one emitted, which the caller drops."""
+        self.duplicates += 1
+        if _worth_logging(self.duplicates):
+            log.debug("%sduplicate packet (#%d) %s", self._prefix(), self.duplicates, detail)
+
+    def count_stale(self, detail: str = "") -> None:
+        """Count (and log) a packet older than the last one emitted, which the caller drops."""
+        self.stale += 1
+        if _worth_logging(self.stale):
+            log.debug("%sstale packet (#%d) %s", self._prefix(), self.stale, detail)
+
+    def _prefix(self) -> str:
+        return f"{self.label}: " if self.label else ""
 
     def observe(self, raw: int) -> int | None:
-        if self.last is None:
+        last = self.last
+        if last is None:
             self.last = raw
             return raw
-        if self.modulus is None:
+        device_last = last - self._offset
+        modulus = self.modulus
+        if modulus is None:
             unwrapped = raw
         else:
-            base = self.last - (self.last % self.modulus)
-            unwrapped = base + raw
+            unwrapped = device_last - (device_last % modulus) + raw
             # choose the candidate nearest to the expected next value
-            if unwrapped < self.last - self.modulus // 2:
-                unwrapped += self.modulus
-            elif unwrapped > self.last + self.modulus // 2:
-                unwrapped -= self.modulus
-        delta = unwrapped - self.last
+            if unwrapped < device_last - modulus // 2:
+                unwrapped += modulus
+            elif unwrapped > device_last + modulus // 2:
+                unwrapped -= modulus
+        delta = unwrapped - device_last
+        if delta > 0:
+            self._run = 0
+            if delta > self.step:
+                self.gaps += 1
+                self.missing += delta // self.step - 1
+            self.last = last = unwrapped + self._offset
+            return last
         if delta == 0:
-            self.duplicates += 1
+            self.count_duplicate(f"counter {raw}")
             return None
-        if delta < 0:
-            self.stale += 1
-            return None
-        if delta > self.step:
-            self.gaps += 1
-            self.missing += delta // self.step - 1
-        self.last = unwrapped
-        return unwrapped
+        if self.restart_after is not None and self._restarted(raw):
+            return self.last
+        self.count_stale(f"counter {raw}, {-delta} behind the last")
+        return None
+
+    def _restarted(self, raw: int) -> bool:
+        """Whether this stale ``raw`` completes a run that shows the counter started again; if so
+        the numbering goes on from it (see the class docstring)."""
+        if self.modulus is None:
+            follows = raw > self._run_last
+        else:
+            follows = 0 < (raw - self._run_last) % self.modulus <= self.modulus // 2
+        self._run = self._run + 1 if self._run and follows else 1
+        self._run_last = raw
+        if self._run < self.restart_after:  # type: ignore[operator]
+            return False
+        last = self.last  # type: ignore[assignment]
+        self.restarts += 1
+        self._run = 0
+        self._offset = last + 1 - raw
+        self.last = last + 1
+        detail = f"counter went back to {raw} ({self.restart_after} packets in a row); numbering goes on at {last + 1}"
+        if self.errors is not None:
+            self.errors.count("counter_restart", detail)
+        log.info("%scounter restart (#%d): %s", self._prefix(), self.restarts, detail)
+        return True
 
 
 class FixedFrameScanner:
@@ -192,7 +285,8 @@ class ReplyTimeout:
 
 class DecoderBase:
     """What every codec's Decoder shares: its id, error counts, the queue behind outgoing(), and
-    gaps from ``self.tracker`` (a SequenceTracker the codec sets up). A codec overrides what differs."""
+    gaps, missing, duplicates and stale from ``self.tracker`` (a SequenceTracker the codec sets
+    up). A codec overrides what differs (several trackers, as MVN keeps one per stream)."""
 
     def __init__(self, *, device_id: str = "") -> None:
         self.device_id = device_id
@@ -203,6 +297,18 @@ class DecoderBase:
     @property
     def gaps(self) -> int:
         return self.tracker.gaps
+
+    @property
+    def missing(self) -> int:
+        return self.tracker.missing
+
+    @property
+    def duplicates(self) -> int:
+        return self.tracker.duplicates
+
+    @property
+    def stale(self) -> int:
+        return self.tracker.stale
 
     def on_connect(self) -> None:
         """Nothing to send: the device streams by itself."""
@@ -231,6 +337,14 @@ class Decoder(Protocol):
     @property
     def gaps(self) -> int:
         """Counter discontinuities seen so far."""
+
+    @property
+    def duplicates(self) -> int:
+        """Packets dropped because they repeated the last one emitted (never emitted twice)."""
+
+    @property
+    def stale(self) -> int:
+        """Packets dropped because they were older than the last one emitted (out of order)."""
 
     # Optional: tick(now_s: float) -> None. The driver calls it on every step with the monotonic
     # clock; decoders that send commands or keep-alives use it for reply time-outs (ReplyTimeout)

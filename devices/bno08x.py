@@ -18,6 +18,11 @@ datasheet's own worked example (pitch -1.10, roll 20.85, acceleration -371, -20,
 
 The board has no clock: device time is the unwrapped index at the fixed 100 Hz rate, so it starts
 at index * 10 ms of the first frame and stays on the board's own timeline across lost frames.
+
+A frame repeating the last index is a duplicate, one with an older index (by less than half the
+256 range) stale: neither is emitted, both are counted in ``duplicates`` / ``stale`` beside
+``gaps``. Three stale frames in a row that count on from each other are an index that started again
+(the board was reset): error "counter_restart", and the counter goes on from the last one emitted.
 """
 from __future__ import annotations
 
@@ -32,7 +37,7 @@ from core.conventions import DEG, FRAME_TO_WORLD, NS_PER_S, STANDARD_GRAVITY
 from core.errors import UsageError
 from core.rotations import matrix_to_quat, quat_from_zyx_euler, quat_multiply, quat_to_euler
 from core.samples import DeviceMessage, Sample
-from devices.base import Decoded, DecoderBase, FixedFrameScanner, SequenceTracker
+from devices.base import COUNTER_RESTART_RUN, Decoded, DecoderBase, FixedFrameScanner, SequenceTracker
 
 KIND = "bno08x-rvc"
 DEFAULT_BAUD = 115200  # UART-RVC runs at 115200 8N1 (datasheet 1.3.5)
@@ -98,7 +103,8 @@ class Decoder(DecoderBase):
         super().__init__(device_id=device_id)
         self.angle_order = angle_order
         self.period_ns = NS_PER_S / float(rate_hz)
-        self.tracker = SequenceTracker(modulus=INDEX_MODULUS)
+        self.tracker = SequenceTracker(modulus=INDEX_MODULUS, restart_after=COUNTER_RESTART_RUN, errors=self.errors,
+                                       label=f"{KIND} {device_id}".rstrip())
         self._scanner = FixedFrameScanner(
             HEADER, FRAME_LEN, self.errors,
             valid=lambda frame: checksum(frame[CHECKED.start:CHECKED.stop]) == frame[FRAME_LEN - 1],
@@ -132,7 +138,7 @@ class Decoder(DecoderBase):
             return None
         counter = self.tracker.observe(index)
         if counter is None:
-            return None  # a repeated or stale index: the tracker counts it
+            return None  # a repeated or stale index: counted (and logged) by the tracker
         yaw_r, pitch_r, roll_r = yaw * ANGLE_RAD_PER_COUNT, pitch * ANGLE_RAD_PER_COUNT, roll * ANGLE_RAD_PER_COUNT
         # finite by construction (int16 angles) and unit up to rounding: renormalise, no validity test
         quat = REFERENCE_TO_WORLD_LEFT @ quat_from_zyx_euler(yaw_r, pitch_r, roll_r)

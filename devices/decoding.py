@@ -20,7 +20,8 @@ FORMATS_FOR_TRANSPORT = {"serial": {"serial"}, "udp": {"pcap", "pcapng"}, "hid":
 
 
 class CaptureDecoding:
-    """Iterate to get the decoded items; afterwards summary() gives counts, errors and gaps."""
+    """Iterate to get the decoded items; afterwards summary() gives counts, errors, gaps, duplicates
+    and stale packets."""
 
     def __init__(self, kind: DeviceKind, path: Path, options: dict | None = None) -> None:
         from devices.captures import read_capture
@@ -77,14 +78,25 @@ class CaptureDecoding:
         return iter(self)
 
     def summary(self) -> dict:
+        """{"samples", "messages", "errors": {kind: n}, "gaps", "duplicates", "stale"}, over every decoder.
+
+        gaps: counter jumps forward (samples lost before the decoder). duplicates: units that repeated
+        the last one's counter (or board time) and were dropped, so each sample is emitted once.
+        stale: units older than the last one emitted (reordered, or a corrupted counter), dropped
+        to keep the output in order. Both are counted beside the gaps, not among the decode errors:
+        the bytes were sound, the sequence was not.
+        """
         errors: Counter = Counter()
-        gaps = 0
+        gaps = duplicates = stale = 0
         for decoder in self.decoders.values():
             errors.update(decoder.errors)
             gaps += decoder.gaps
+            duplicates += decoder.duplicates
+            stale += decoder.stale
         errors.update({f"capture_{k}": v for k, v in self.capture.errors.items()})
         return {"samples": self.samples, "messages": self.messages,
-                "errors": dict(sorted((k, v) for k, v in errors.items() if v)), "gaps": gaps}
+                "errors": dict(sorted((k, v) for k, v in errors.items() if v)), "gaps": gaps,
+                "duplicates": duplicates, "stale": stale}
 
 
 def decode_capture(kind: DeviceKind, path: Path, options: dict | None = None) -> CaptureDecoding:

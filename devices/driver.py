@@ -120,11 +120,23 @@ class DeviceDriver:
 
     @property
     def gaps(self) -> int:
+        """Counter jumps forward over all decoders (samples the device sent that never arrived)."""
         return sum(decoder.gaps for decoder in self.decoders.values())
 
+    @property
+    def duplicates(self) -> int:
+        """Packets dropped over all decoders because they repeated the last one (emitted once only)."""
+        return sum(decoder.duplicates for decoder in self.decoders.values())
+
+    @property
+    def stale(self) -> int:
+        """Packets dropped over all decoders because they were older than the last one emitted."""
+        return sum(decoder.stale for decoder in self.decoders.values())
+
     def stats(self) -> dict:
-        """JSON-ready counts: what was moved, decode errors by kind, counter gaps."""
-        return {**asdict(self.counts), "errors": dict(self.errors), "gaps": self.gaps}
+        """JSON-ready counts: what was moved, decode errors by kind, counter gaps, duplicates, stale."""
+        return {**asdict(self.counts), "errors": dict(self.errors), "gaps": self.gaps,
+                "duplicates": self.duplicates, "stale": self.stale}
 
     def wait_open(self, timeout_s: float) -> bool:
         """Block until the transport is open (another thread runs run()); False on time-out."""

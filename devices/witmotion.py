@@ -41,7 +41,7 @@ from core.errors import UsageError
 from core.rotations import matrix_to_quat, quat_from_zyx_euler, quat_multiply, quat_to_euler, quat_valid
 from core.samples import DeviceMessage, Sample
 from devices.ahrs import OrientationFilter
-from devices.base import Decoded, DecoderBase, FixedFrameScanner, SequenceTracker
+from devices.base import COUNTER_RESTART_RUN, Decoded, DecoderBase, FixedFrameScanner, SequenceTracker
 
 KIND = "witmotion"
 DEFAULT_BAUD = 9600  # bare boards (WT901 datasheet default); enclosed / USB units ship at 115200
@@ -324,6 +324,14 @@ class Decoder(DecoderBase):
     devices.ahrs.OrientationFilter when the board sends neither quaternion nor angles.
     The board has no sample counter: ``counter`` counts cycles, advanced by the 0x50 clock where
     present, so cycles lost on the wire show as gaps.
+
+    The 0x50 board time (1 ms resolution, the board's period at least 5 ms) is also what tells a
+    repeated cycle: one with the same board time as the last cycle emitted is a duplicate, one with
+    an earlier time is stale. Neither is emitted (each cycle once, in order); both are counted in
+    ``duplicates`` / ``stale`` beside ``gaps``. A board whose clock was set back or reset keeps
+    sending earlier times: COUNTER_RESTART_RUN cycles in a row whose times go on from each other
+    are taken as the new clock (error "clock_backwards", once), the earlier ones of that run having
+    been counted stale. Without 0x50 packets a repeated cycle cannot be told from a new one.
     """
 
     KIND = KIND
@@ -338,7 +346,7 @@ class Decoder(DecoderBase):
         super().__init__(device_id=device_id)
         self.rate_hz = float(rate_hz)
         self.gyro_word = gyro_word
-        self.tracker = SequenceTracker()
+        self.tracker = SequenceTracker(label=f"{KIND} {device_id}".rstrip())
         self._filter = OrientationFilter() if ahrs else None
         self._scanner = FixedFrameScanner(
             bytes((HEADER,)), PACKET_LEN, self.errors,
@@ -352,6 +360,8 @@ class Decoder(DecoderBase):
         self._last_time_ns: int | None = None
         self._min_period_ns: int | None = None
         self._last_time_real = False  # whether _last_time_ns came from a 0x50 packet
+        self._back_run = 0  # cycles in a row dated before _last_time_ns, each after the one before
+        self._back_last_ns = 0  # board time of the latest of them
 
     # -- protocol surface --
     def on_connect(self) -> None:
@@ -415,8 +425,9 @@ class Decoder(DecoderBase):
         if sample is not None:
             out.append(sample)
 
-    def _clock(self, cycle: dict[int, tuple]) -> tuple[int, int]:
-        """(counter, device time ns) of a cycle: from the board clock where sent, else counted."""
+    def _clock(self, cycle: dict[int, tuple]) -> tuple[int, int] | None:
+        """(counter, device time ns) of a cycle: from the board clock where sent, else counted;
+        None for a repeated or stale cycle (counted by the tracker), which is not emitted."""
         nominal_ns = int(round(NS_PER_S / self.rate_hz))
         time_fields = cycle.get(PacketType.TIME)
         time_ns = _time_ns(time_fields) if time_fields is not None else None
@@ -426,12 +437,14 @@ class Decoder(DecoderBase):
         if time_ns is not None and self._last_time_ns is not None:
             delta = time_ns - self._last_time_ns
             if delta > 0:
+                self._back_run = 0
                 # the smallest step seen is the board's own period: larger steps are lost cycles
                 if self._last_time_real and (self._min_period_ns is None or delta < self._min_period_ns):
                     self._min_period_ns = delta
                 step = max(1, int(round(delta / (self._min_period_ns or nominal_ns))))
-            elif self._last_time_real:  # an estimated time may overshoot; only the board's own can go back
-                self.errors.count("clock_backwards", f"{delta} ns")
+            elif self._last_time_real and not self._clock_went_back(time_ns, delta):
+                # an estimated time may overshoot; only the board's own time repeats or goes back
+                return None
         self._last_time_real = time_ns is not None
         if time_ns is None:
             if self._last_time_ns is None:
@@ -442,8 +455,28 @@ class Decoder(DecoderBase):
         self._last_time_ns = time_ns
         return self._counter, time_ns
 
+    def _clock_went_back(self, time_ns: int, delta: int) -> bool:
+        """A cycle dated at or before the last one emitted (``delta`` <= 0 ns): counted as a
+        duplicate or stale cycle (False: drop it), or True when it completes the run that shows
+        the board clock was set back (see the class docstring): then it is emitted, one counter on."""
+        if delta == 0 or (self._back_run and time_ns == self._back_last_ns):
+            self.tracker.count_duplicate(f"board time {time_ns // 1_000_000} ms repeated")
+            return False
+        self._back_run = self._back_run + 1 if self._back_run and time_ns > self._back_last_ns else 1
+        self._back_last_ns = time_ns
+        if self._back_run < COUNTER_RESTART_RUN:
+            self.tracker.count_stale(f"board time {-delta / 1e6:.0f} ms before the last cycle")
+            return False
+        self._back_run = 0
+        self.errors.count("clock_backwards", f"board clock went back {-delta / 1e6:.0f} ms "
+                          f"({COUNTER_RESTART_RUN} cycles in a row): following the new time")
+        return True
+
     def _sample(self, cycle: dict[int, tuple]) -> Sample | None:
-        counter, time_ns = self._clock(cycle)
+        clock = self._clock(cycle)
+        if clock is None:
+            return None  # a repeated or stale cycle: counted (and logged) by the tracker
+        counter, time_ns = clock
         self.tracker.observe(counter)
         extras: dict[str, Any] = {}
         acc = gyro = mag = quat = None

@@ -37,12 +37,18 @@ Sample.counter is PacketCounter unwrapped across its 65536 wrap (without a Packe
 decoder's own count of MTData2 messages); device_time_ns is SampleTimeFine (100 us ticks) unwrapped
 across its u32 wrap, or None without one.
 
+An MTData2 message that repeats the last PacketCounter is a duplicate and one with an older
+PacketCounter is stale: neither is emitted (a sample is emitted once, in order), and both are
+counted in ``duplicates`` and ``stale`` beside ``gaps`` (devices.base.SequenceTracker). Three stale
+messages in a row that count on from each other are a PacketCounter that started again (the MTi was
+reset): counted as error "counter_restart", and the counter goes on from the last one emitted.
+
 Decode errors counted in ``Decoder.errors``: "checksum", "bad_length" (length field above the
 protocol maximum, an item size that does not fit its data id or overruns the payload, a control
 message of the wrong size), "resync" (one per run of skipped bytes), "truncated" (finish() with a
 partial frame), "unknown_data_id", "unknown_message", "non_finite" (the item is dropped, the rest of
 the sample kept), "non_unit_quaternion" (dropped), "bad_rotation_matrix" (dropped), "handshake"
-(an output-configuration echo that differs from what was sent).
+(an output-configuration echo that differs from what was sent), "counter_restart" (see above).
 """
 from __future__ import annotations
 
@@ -65,7 +71,7 @@ from core.rotations import (
     quat_to_matrix,
 )
 from core.samples import DeviceMessage, Sample
-from devices.base import DecoderBase, ReplyTimeout, SequenceTracker
+from devices.base import COUNTER_RESTART_RUN, DecoderBase, ReplyTimeout, SequenceTracker
 
 KIND = "xbus"
 
@@ -722,7 +728,8 @@ class Decoder(DecoderBase):
 
     def __init__(self, *, device_id: str = "", output_configuration: Sequence[tuple[int, int]] | None = None) -> None:
         super().__init__(device_id=device_id)
-        self.tracker = SequenceTracker(modulus=PACKET_COUNTER_MODULUS)
+        self.tracker = SequenceTracker(modulus=PACKET_COUNTER_MODULUS, restart_after=COUNTER_RESTART_RUN,
+                                       errors=self.errors, label=f"{KIND} {device_id}".rstrip())
         self._time = _Unwrap(SAMPLE_TIME_FINE_MODULUS)
         self._buffer = bytearray()
         self._discarded = 0  # bytes skipped since the last good frame
@@ -985,7 +992,7 @@ class Decoder(DecoderBase):
         if raw_counter is not None:
             counter = self.tracker.observe(raw_counter)
             if counter is None:
-                return None  # a duplicate or stale packet: the tracker counted it
+                return None  # a duplicate or stale packet: counted (and logged) by the tracker
         else:
             counter = self._message_count - 1
         ticks = values.get("sample_time_fine")

@@ -23,11 +23,22 @@ forgotten without a restart.
 
 Devices without a clock (``device_time_ns`` None, e.g. SlimeVR) are placed at their arrival time.
 The clock arrives as arguments (sans-I/O): nothing here reads time.
+
+Reading offsets. A device clock need not start anywhere near the session's zero: the WitMotion
+board's time is its RTC date (ns since 1970), the MTi's SampleTimeFine counts from its power-up,
+so ``offset_ns`` is often a number like -1.7e18 ns that says nothing by itself. The estimate
+therefore also keeps its first point (``first_device_ns``, ``first_offset_ns``: the first sample's
+device time and its session minus device time, kept across jumps), and describe_device_clock()
+gives a summary the device clock's start in words (a date, or a span since the device's zero) and
+the fitted offsets relative to that first-sample offset, in ms: the first sample's delay, the
+drift over the session, and any jump show there as the small numbers they are.
 """
 from __future__ import annotations
 
 from collections import deque
 from dataclasses import asdict, dataclass
+from datetime import UTC, datetime
+from typing import Any
 
 import numpy as np
 
@@ -88,7 +99,11 @@ class ClockEstimate:
     points: points added since the (re)start; windows: closed windows in the fit;
     jumps: confirmed device clock jumps; outliers: points kept out of the fit as jump candidates;
     confidence: 0..1, closed windows over settings.settle_windows;
-    device_clock: False for a device without a clock (then session time = arrival time).
+    device_clock: False for a device without a clock (then session time = arrival time);
+    first_device_ns / first_offset_ns: the device time of the very first point given (kept across
+      jumps and restarts of the fit) and its session (arrival) minus device time: the offset as the
+      first sample alone shows it, the reference that describe_device_clock() reads offsets
+      against. None for a device without a clock (and in estimates written before they existed).
     """
 
     offset_ns: int
@@ -102,6 +117,8 @@ class ClockEstimate:
     outliers: int
     confidence: float
     device_clock: bool = True
+    first_device_ns: int | None = None
+    first_offset_ns: int | None = None
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -111,12 +128,12 @@ class ClockEstimate:
 class _Window:
     index: int
     x: float = 0.0  # device ns since the reference of the least-delayed point
-    r: float = float("inf")  # its arrival minus device time, ns
+    r: float = float("inf")  # its arrival minus device time, ns, less the estimator's _base_ns
 
 
 @dataclass
 class _Fit:
-    intercept: float  # r at x = 0, ns
+    intercept: float  # r at x = 0, ns (relative to the estimator's _base_ns, as the windows' r)
     slope: float  # dimensionless (ns per ns)
     residual: float = 0.0
 
@@ -150,6 +167,8 @@ class ClockEstimator:
         self.jumps = 0
         self.outliers = 0
         self.clockless_points = 0
+        self.first_device_ns: int | None = None  # the first point ever given (see ClockEstimate)
+        self.first_offset_ns: int | None = None
         self._last_device_ns: int | None = None
         self._candidates: deque[tuple[int, int]] = deque(maxlen=MAX_CANDIDATES)
         self._candidate_start_ns = 0  # arrival of the first candidate of the current run
@@ -157,6 +176,10 @@ class ClockEstimator:
 
     def _restart(self) -> None:
         self.reference_device_ns: int | None = None
+        # arrival minus device time of the reference point, exact: the fit works on r less this, so
+        # its floats stay small (a calendar device clock makes r about -1.7e18 ns, where a float64
+        # resolves only 256 ns) and offsets come back as exact integers plus a small fitted part
+        self._base_ns = 0
         self.points = 0
         self._windows: deque[_Window] = deque(maxlen=self.settings.max_windows)
         self._current: _Window | None = None
@@ -174,17 +197,19 @@ class ClockEstimator:
         if device_time_ns is None:
             self.clockless_points += 1
             return arrival_ns
+        if self.first_device_ns is None:
+            self.first_device_ns, self.first_offset_ns = device_time_ns, arrival_ns - device_time_ns
         fit = self._fit
         if fit is not None:
             x = device_time_ns - self.reference_device_ns  # type: ignore[operator]
-            off = (arrival_ns - device_time_ns) - (fit.intercept + fit.slope * x)
+            off = (arrival_ns - device_time_ns - self._base_ns) - (fit.intercept + fit.slope * x)
             if off > self._threshold_ns or off < -self._threshold_ns:
                 self._candidate(device_time_ns, arrival_ns)
                 return arrival_ns
             if self._candidates:
                 self._candidates.clear()  # a point back on the line: the run was late traffic, not a jump
             self._take(device_time_ns, arrival_ns, x)
-            return device_time_ns + int(round(fit.intercept + fit.slope * x))
+            return device_time_ns + self._base_ns + int(round(fit.intercept + fit.slope * x))
         self._take(device_time_ns, arrival_ns, 0 if self.reference_device_ns is None
                    else device_time_ns - self.reference_device_ns)
         return self.to_session(device_time_ns)
@@ -192,10 +217,11 @@ class ClockEstimator:
     def _take(self, device_time_ns: int, arrival_ns: int, x: int) -> None:
         if self.reference_device_ns is None:
             self.reference_device_ns = device_time_ns
+            self._base_ns = arrival_ns - device_time_ns
             x = 0
         self.points += 1
         self._last_device_ns = device_time_ns
-        r = arrival_ns - device_time_ns
+        r = arrival_ns - device_time_ns - self._base_ns
         index = int(x // self._window_ns)
         current = self._current
         if current is None:
@@ -244,7 +270,7 @@ class ClockEstimator:
         if fit is None or self.reference_device_ns is None:
             raise UsageError("no clock estimate yet: add() a point with a device time first")
         x = device_time_ns - self.reference_device_ns
-        return device_time_ns + int(round(fit.intercept + fit.slope * x))
+        return device_time_ns + self._base_ns + int(round(fit.intercept + fit.slope * x))
 
     def estimate(self) -> ClockEstimate | None:
         """The current fit, or None before any point; a device without a clock gets device_clock False."""
@@ -256,18 +282,98 @@ class ClockEstimator:
             return None
         last_x = (self._last_device_ns or self.reference_device_ns) - self.reference_device_ns
         return ClockEstimate(
-            offset_ns=int(round(fit.intercept)),
+            offset_ns=self._base_ns + int(round(fit.intercept)),
             drift_ppm=fit.slope / PPM,
             reference_device_ns=self.reference_device_ns,
-            offset_now_ns=int(round(fit.intercept + fit.slope * last_x)),
+            offset_now_ns=self._base_ns + int(round(fit.intercept + fit.slope * last_x)),
             points=self.points,
             windows=len(self._windows),
             residual_ns=fit.residual,
             jumps=self.jumps,
             outliers=self.outliers,
             confidence=min(1.0, len(self._windows) / self.settings.settle_windows),
+            first_device_ns=self.first_device_ns,
+            first_offset_ns=self.first_offset_ns,
         )
 
     def buffer_sizes(self) -> dict[str, int]:
         """Lengths of the internal buffers (bounded whatever the number of points)."""
         return {"windows": len(self._windows), "candidates": len(self._candidates)}
+
+
+# --- offsets for people ----------------------------------------------------------------------------
+
+# Device times in this range are read as calendar dates (ns since 1970, UTC): 2000-01-01 to 2100-01-01.
+# A counter since power-up never reaches 30 years; a board RTC that was never set starts in 2000.
+CALENDAR_FROM_NS = 946_684_800 * NS_PER_S
+CALENDAR_TO_NS = 4_102_444_800 * NS_PER_S
+NS_PER_MS = 1_000_000
+
+
+def readable_span(ns: int) -> str:
+    """A signed duration for people, largest unit first, to the millisecond: "4 d 23 h 18 min 40.000 s"."""
+    sign = "-" if ns < 0 else ""
+    ms = (abs(int(ns)) + NS_PER_MS // 2) // NS_PER_MS
+    days, ms = divmod(ms, 86_400_000)
+    hours, ms = divmod(ms, 3_600_000)
+    minutes, ms = divmod(ms, 60_000)
+    parts = [f"{days} d"] if days else []
+    if days or hours:
+        parts.append(f"{hours} h")
+    if days or hours or minutes:
+        parts.append(f"{minutes} min")
+    parts.append(f"{ms / 1000:.3f} s")
+    return sign + " ".join(parts)
+
+
+def readable_device_time(device_ns: int) -> str:
+    """A device time for people: a UTC date where it reads as one (CALENDAR_FROM_NS..CALENDAR_TO_NS,
+    e.g. a WitMotion board's RTC), else the span since the device clock's zero (a counter since
+    power-up, e.g. the MTi's SampleTimeFine)."""
+    device_ns = int(device_ns)
+    if CALENDAR_FROM_NS <= device_ns < CALENDAR_TO_NS:
+        seconds, rest = divmod(device_ns, NS_PER_S)
+        stamp = datetime.fromtimestamp(seconds, tz=UTC)
+        return f"{stamp:%Y-%m-%d %H:%M:%S}.{rest // NS_PER_MS:03d} UTC (a calendar clock)"
+    return f"{readable_span(device_ns)} since the device clock's zero"
+
+
+def describe_device_clock(estimate: dict | None, first_device_ns: int | None = None,
+                          first_offset_ns: int | None = None) -> dict[str, Any]:
+    """What a summary prints about a device clock beside its estimate (the JSON of a ClockEstimate).
+
+    The first point is the estimate's own (first_device_ns / first_offset_ns) where it has one,
+    else the one given (a session's first sample with a device time: its device time and session
+    minus device time). Returns, all None for a device without a clock or without any point:
+
+    - device_clock_start: the device time of the first sample in words (readable_device_time): when
+      the device's clock stood at the session's first sample;
+    - first_sample_offset_ns: session minus device time of that sample, exact: the offset as one
+      sample shows it, huge whenever the device clock counts from far away;
+    - clock_offset_vs_first_ms: the fitted offset_ns minus first_sample_offset_ns, in ms. Without a
+      jump the fit's reference is that same sample, so this is minus its delay over the fitted line
+      (small: a fraction of a ms on serial, a few ms over Wi-Fi); after a jump it shows the jump;
+    - clock_offset_now_vs_first_ms: offset_now_ns (the fit at the latest device time) minus
+      first_sample_offset_ns, in ms: the above plus the drift over the session.
+    """
+    out: dict[str, Any] = {"device_clock_start": None, "first_sample_offset_ns": None,
+                           "clock_offset_vs_first_ms": None, "clock_offset_now_vs_first_ms": None}
+    estimate = estimate if isinstance(estimate, dict) else {}
+    if estimate.get("device_clock") is False:
+        return out
+    own_device, own_offset = estimate.get("first_device_ns"), estimate.get("first_offset_ns")
+    if _is_int(own_device) and _is_int(own_offset):
+        first_device_ns, first_offset_ns = own_device, own_offset
+    if not (_is_int(first_device_ns) and _is_int(first_offset_ns)):
+        return out
+    out["device_clock_start"] = readable_device_time(first_device_ns)  # type: ignore[arg-type]
+    out["first_sample_offset_ns"] = int(first_offset_ns)  # type: ignore[arg-type]
+    for key, name in (("offset_ns", "clock_offset_vs_first_ms"), ("offset_now_ns", "clock_offset_now_vs_first_ms")):
+        value = estimate.get(key)
+        if _is_int(value):
+            out[name] = round((value - first_offset_ns) / NS_PER_MS, 3)  # type: ignore[operator]
+    return out
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)

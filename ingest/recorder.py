@@ -17,7 +17,10 @@ Threads and queues::
   the bytes at their arrival time; for each Sample it places the device time on the session clock
   with that device's ClockEstimator (ingest/clock.py) and writes it; DeviceMessages and link events
   go to the events channel. Every ``status_interval_s`` it writes each device's clock estimate,
-  and "gap" / "drops" / "clock_jump" events (with "count" and "total") when those counts grew.
+  and "gap" / "duplicate" / "stale" / "drops" / "clock_jump" events (with "count" and "total")
+  when those counts grew: "duplicate" and "stale" count the packets the decoder dropped because
+  they repeated the last one or were older than it (devices.base.SequenceTracker), so a dropped
+  repeat is on record beside the gaps.
   It calls writer.flush_if_due() on every round, so chunks reach the disk within the writer's
   flush interval even while devices are quiet.
 - Session times of one device never go backwards: a correction of the clock fit that would place
@@ -245,6 +248,8 @@ class DeviceStats:
     dropped: dict = field(default_factory=dict)  # entry kind ("raw", "sample", "message") -> lost
     preview_drops: int = 0
     gaps: int = 0
+    duplicates: int = 0  # packets that repeated the last one's counter: dropped, the sample was already written
+    stale: int = 0  # packets older than the last one emitted (reordered, corrupted counter): dropped
     decode_errors: dict = field(default_factory=dict)
     queue_peak: int = 0
     clock: dict | None = None
@@ -277,10 +282,14 @@ class _Device:
         self.drops: Counter = Counter()
         self.dropped: Counter = Counter()
         self.gaps_seen = 0
+        self.duplicates_seen = 0
+        self.stale_seen = 0
         self.errors_seen: dict = {}
         # writer-thread state
         self.drops_written = 0
         self.gaps_written = 0
+        self.duplicates_written = 0
+        self.stale_written = 0
         self.last_session_ns = -(1 << 62)
         self.clock_points_written = -1
         self.jumps_written = 0
@@ -418,7 +427,8 @@ class Recorder:
     # --- reporting ------------------------------------------------------------------------------
 
     def stats(self) -> dict[str, dict]:
-        """Per device, JSON-ready: counts written, drops by reason, gaps, decode errors, clock estimate."""
+        """Per device, JSON-ready: counts written, drops by reason, gaps, duplicates, stale packets,
+        decode errors, clock estimate."""
         out = {}
         for device_id, device in self.devices.items():
             stats = device.stats
@@ -426,6 +436,8 @@ class Recorder:
             stats.dropped = dict(device.dropped)
             stats.preview_drops = self.preview.dropped.get(device_id, 0)
             stats.gaps = device.gaps_seen
+            stats.duplicates = device.duplicates_seen
+            stats.stale = device.stale_seen
             stats.decode_errors = dict(device.errors_seen)
             stats.queue_peak = device.queue.peak
             estimate = device.clock.estimate()
@@ -459,7 +471,9 @@ class Recorder:
         for device_id, device in self.devices.items():
             lost = sum(device.drops.values())
             parts.append(f"{device_id}: {device.stats.samples} samples"
-                         + (f", {lost} dropped" if lost else "") + (f", {device.gaps_seen} gaps" if device.gaps_seen else ""))
+                         + (f", {lost} dropped" if lost else "") + (f", {device.gaps_seen} gaps" if device.gaps_seen else "")
+                         + (f", {device.duplicates_seen} duplicates" if device.duplicates_seen else "")
+                         + (f", {device.stale_seen} stale" if device.stale_seen else ""))
         parts.append(f"{int(getattr(self.writer, 'bytes_written', 0)) / 1e6:.1f} MB")
         return "  ".join(parts)
 
@@ -486,8 +500,7 @@ class Recorder:
         try:
             while not self._stop_readers.is_set():
                 driver.step(STEP_TIMEOUT_S)
-                device.gaps_seen = driver.gaps
-                device.errors_seen = driver.errors
+                self._take_counts(device, driver)
         except Exception as exc:  # a bug in a codec or transport ends this device, not the session
             log.exception("reader of %s failed", device.spec.device_id)
             device.put((EVENT, LinkEvent(device.spec.kind, device.spec.device_id, "failed", time.monotonic_ns(),
@@ -498,8 +511,15 @@ class Recorder:
                 driver.close()
             except Exception:
                 log.exception("closing %s failed", device.spec.device_id)
-            device.gaps_seen = driver.gaps
-            device.errors_seen = driver.errors
+            self._take_counts(device, driver)
+
+    @staticmethod
+    def _take_counts(device: _Device, driver: DeviceDriver) -> None:
+        """The driver's sequence and error counts, for the writer thread (reader thread)."""
+        device.gaps_seen = driver.gaps
+        device.duplicates_seen = driver.duplicates
+        device.stale_seen = driver.stale
+        device.errors_seen = driver.errors
 
     # --- the writer thread ----------------------------------------------------------------------
 
@@ -559,7 +579,8 @@ class Recorder:
                 stats.link_events += 1
 
     def _write_periodic(self, now_s: int, *, final: bool) -> None:
-        """Drops and gaps events where the counts grew; clock updates where the estimate moved."""
+        """Drops, gap, duplicate and stale events where the counts grew; clock updates where the
+        estimate moved."""
         for device_id, device in self.devices.items():
             lost = sum(device.drops.values())
             if lost != device.drops_written:
@@ -567,11 +588,13 @@ class Recorder:
                     "type": "drops", "reason": "queue_full", "count": lost - device.drops_written, "total": lost,
                     "by_kind": dict(device.dropped)})
                 device.drops_written = lost
-            gaps = device.gaps_seen
-            if gaps != device.gaps_written:
-                self.writer.write_event(device_id, now_s, {"type": "gap", "count": gaps - device.gaps_written,
-                                                           "total": gaps})
-                device.gaps_written = gaps
+            for kind, seen, written in (("gap", "gaps_seen", "gaps_written"),
+                                        ("duplicate", "duplicates_seen", "duplicates_written"),
+                                        ("stale", "stale_seen", "stale_written")):
+                total, before = getattr(device, seen), getattr(device, written)
+                if total != before:
+                    self.writer.write_event(device_id, now_s, {"type": kind, "count": total - before, "total": total})
+                    setattr(device, written, total)
             estimate = device.clock.estimate()
             if estimate is None:
                 continue

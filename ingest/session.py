@@ -23,8 +23,10 @@ File layout (MCAP, written with the ``mcap`` library, zstd chunks, profile "couc
                               "link" (link_event_json: a transport went away / came back / fell
                               silent), "message" (device_message_json: metadata, acks, incomplete
                               samples), "drops" {"count": n, "reason": "..."} (samples or data lost
-                              before the writer, e.g. a full queue), "gap" {"missing": n, ...}
-                              (a device counter jumped); other types may be added and are kept.
+                              before the writer, e.g. a full queue), "gap" {"count": n, "total": n}
+                              (a device counter jumped), "duplicate" / "stale" {"count", "total"}
+                              (packets the decoder dropped: a repeat of the last one, or one older
+                              than it), "clock_jump"; other types may be added and are kept.
         "/devices/D/clock"    message encoding "json": the device clock estimate as ingest.clock
                               produces it ({"offset_ns", "drift_ppm", ...}), about once a second.
     Metadata records (map<str, str>; structured values are JSON strings). Records of the same name
@@ -37,7 +39,8 @@ File layout (MCAP, written with the ``mcap`` library, zstd chunks, profile "couc
         "subject", "calibration", "chair", "user" (free --meta k=v pairs): as the recorder gives them
         "clock" (at finish): device id -> final clock estimate JSON
         "stats" (at finish): device id -> {"samples", "raw_chunks", "raw_bytes", "events",
-                      "clock_updates"} counted by the writer, merged with the recorder's (drops, gaps ...)
+                      "clock_updates"} counted by the writer, merged with the recorder's (drops,
+                      gaps, duplicates, stale, decode_errors ...)
 
 Durability
     Chunks are closed, written and fsync()ed at least every ``flush_interval_s`` (default 0.5 s) of

@@ -81,14 +81,16 @@ offset size type  field
 EVENT_SCHEMA = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": "couch.Event",
-    "description": "A link event, device message, drop count or counter gap of one device",
+    "description": "A link event, device message, drop count, counter gap or dropped repeated/stale packets of one device",
     "type": "object",
     "properties": {
-        "type": {"type": "string", "description": "link | message | drops | gap | ..."},
+        "type": {"type": "string", "description": "link | message | drops | gap | duplicate | stale | clock_jump | ..."},
         "event": {"type": "string", "description": "link: connected, disconnected, silent, resumed, reconnect_failed"},
         "message": {"type": "string", "description": "message: the device's message type"},
         "content": {"type": "object"},
-        "count": {"type": "integer", "description": "drops: how many were lost"},
+        "count": {"type": "integer", "description": "drops: how many were lost; gap, duplicate, stale, clock_jump: "
+                                                    "how many since the previous event of the type"},
+        "total": {"type": "integer", "description": "gap, duplicate, stale, drops, clock_jump: how many so far"},
         "reason": {"type": "string"},
         "missing": {"type": "integer", "description": "gap: counter values skipped"},
     },
@@ -113,6 +115,10 @@ CLOCK_SCHEMA = {
         "outliers": {"type": "integer"},
         "confidence": {"type": "number"},
         "device_clock": {"type": "boolean"},
+        "first_device_ns": {"type": ["integer", "null"],
+                            "description": "device time of the first sample the estimate was given (kept across jumps)"},
+        "first_offset_ns": {"type": ["integer", "null"],
+                            "description": "session minus device time of that first sample"},
     },
 }
 

@@ -28,7 +28,8 @@ from mcap.records import (
 
 from core.errors import InputError, UsageError
 from core.samples import Sample
-from ingest.session_format import MCAP_MAGIC, SAMPLE_HEADER, STREAMS, decode_raw, decode_sample
+from ingest.clock import describe_device_clock
+from ingest.session_format import MCAP_MAGIC, NO_DEVICE_TIME, SAMPLE_HEADER, STREAMS, decode_raw, decode_sample
 
 # ---------------------------------------------------------------------------------------------
 # Reading
@@ -491,15 +492,34 @@ def _total(value: Any) -> int:
     return int(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else 0
 
 
+def _device_counts() -> dict:
+    return {"samples": 0, "first": None, "last": None, "raw_chunks": 0, "raw_bytes": 0, "events": Counter(),
+            "drops": 0, "gaps": 0, "duplicates": 0, "stale": 0, "clock": None, "first_clocked": None}
+
+
 def summarize(session: Session) -> dict:
-    """What `cli.py inspect` prints: per device counts, rates, times, gaps, drops and clock; metadata."""
+    """What `cli.py inspect` prints: per device counts, rates, times, gaps, drops and clock; metadata.
+
+    Per device: kind, url, segment; samples, rate_hz, first_s / last_s (session times); raw_chunks,
+    raw_bytes; events by type, link_events, messages; gaps (counter jumps), duplicates (packets
+    dropped as repeats of the last one) and stale (packets dropped as older than the last one),
+    drops (entries lost before the writer) with drops_by_reason where the recorder gave reasons:
+    from the final "stats" metadata where present, else summed from the events. clock: the final
+    clock estimate (else the last clock update), as ingest.clock.ClockEstimate.to_json writes it.
+
+    Beside it, because a device clock may count from anywhere (offset_ns like -1.7e18 ns for a
+    board that keeps the date), ingest.clock.describe_device_clock's keys: device_clock_start (the
+    device time of the first sample, in words: a date or a span since the device's zero),
+    first_sample_offset_ns (that sample's session minus device time), clock_offset_vs_first_ms and
+    clock_offset_now_vs_first_ms (the fitted offsets relative to it, in ms: small numbers, where a
+    drift or a jump is seen). The first sample is the clock estimate's own first point where it
+    records one, else the earliest sample in the file with a device time.
+    """
     streams = {}
     for device_id, ids in session._device_channels.items():
         for stream, channel_id in ids.items():
             streams[channel_id] = (device_id, stream)
-    per: dict[str, dict] = {d: {"samples": 0, "first": None, "last": None, "raw_chunks": 0, "raw_bytes": 0,
-                                "events": Counter(), "drops": 0, "gaps": 0, "clock": None}
-                            for d in session.devices}
+    per: dict[str, dict] = {d: _device_counts() for d in session.devices}
     start = end = None
     unknown = 0
     for channel_id, log_time, _, data in session.messages():
@@ -508,16 +528,21 @@ def summarize(session: Session) -> dict:
             unknown += 1
             continue
         device_id, stream = where
-        counts = per.setdefault(device_id, {"samples": 0, "first": None, "last": None, "raw_chunks": 0,
-                                            "raw_bytes": 0, "events": Counter(), "drops": 0, "gaps": 0, "clock": None})
+        counts = per.get(device_id)
+        if counts is None:
+            counts = per[device_id] = _device_counts()
         if stream == "samples":
             if len(data) < SAMPLE_HEADER.size:
                 session.errors["bad_sample"] += 1
                 continue
-            t = SAMPLE_HEADER.unpack_from(data)[5]  # session_time_ns
+            header = SAMPLE_HEADER.unpack_from(data)
+            device_t, t = header[4], header[5]  # device_time_ns, session_time_ns
             counts["samples"] += 1
             counts["first"] = t if counts["first"] is None else min(counts["first"], t)
             counts["last"] = t if counts["last"] is None else max(counts["last"], t)
+            clocked = counts["first_clocked"]
+            if device_t != NO_DEVICE_TIME and (clocked is None or t < clocked[1]):
+                counts["first_clocked"] = (device_t, t)
         elif stream == "raw":
             counts["raw_chunks"] += 1
             counts["raw_bytes"] += max(len(data) - 1 - (data[0] if data else 0), 0)
@@ -535,6 +560,8 @@ def summarize(session: Session) -> dict:
                     counts["drops"] += _total(value.get("count", 1))
                 elif kind in ("gap", "gaps"):
                     counts["gaps"] += _total(value.get("count", 1))
+                elif kind in ("duplicate", "stale"):
+                    counts["duplicates" if kind == "duplicate" else "stale"] += _total(value.get("count", 1))
         start = log_time if start is None else min(start, log_time)
         end = log_time if end is None else max(end, log_time)
     final_clock = session.metadata.get("clock", {})
@@ -546,6 +573,8 @@ def summarize(session: Session) -> dict:
         stats = stats if isinstance(stats, dict) else {}
         first, last, n = counts["first"], counts["last"], counts["samples"]
         span = (last - first) / 1e9 if n > 1 else 0.0
+        clock = _json_value(final_clock.get(device_id)) if device_id in final_clock else counts["clock"]
+        clocked = counts["first_clocked"]
         devices[device_id] = {
             "kind": entry.kind if entry else None, "url": entry.url if entry else None,
             "segment": entry.segment if entry else None,
@@ -555,8 +584,12 @@ def summarize(session: Session) -> dict:
             "events": dict(counts["events"]), "link_events": counts["events"].get("link", 0),
             "messages": counts["events"].get("message", 0),
             "gaps": _total(stats["gaps"]) if "gaps" in stats else counts["gaps"],
+            "duplicates": _total(stats["duplicates"]) if "duplicates" in stats else counts["duplicates"],
+            "stale": _total(stats["stale"]) if "stale" in stats else counts["stale"],
             "drops": _total(stats["drops"]) if "drops" in stats else counts["drops"],
-            "clock": _json_value(final_clock.get(device_id)) if device_id in final_clock else counts["clock"],
+            "clock": clock,
+            **describe_device_clock(clock if isinstance(clock, dict) else None,
+                                    *((clocked[0], clocked[1] - clocked[0]) if clocked else (None, None))),
         }
         if isinstance(stats.get("drops"), dict):
             devices[device_id]["drops_by_reason"] = stats["drops"]

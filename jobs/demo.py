@@ -43,6 +43,28 @@ def _samples_in(kind_name: str, path: Path) -> int:
     return sum(isinstance(item, Sample) for item in decode_capture(KINDS[kind_name], path))
 
 
+def _device_report(info: dict, sent: int | None) -> dict:
+    """One device's line of the demo's recording report, from inspect's summary of the session.
+
+    clock_offset_ms and clock_drift_ppm are the clock estimate as fitted (session = device + offset):
+    for a device whose clock counts from far away (the WitMotion board's RTC date, the MTi's
+    SampleTimeFine since power-up) the offset is a huge number. So the report also gives, as
+    `inspect` does, device_clock_start (where the device clock stood at its first sample, as a date
+    or a span) and the fitted offset relative to that first sample's own offset, at the start and
+    at the end of the recording, in ms (ingest.clock.describe_device_clock): small numbers, where a
+    late first sample, a drift or a jump shows.
+    """
+    clock = info.get("clock") or None
+    return {"sent": sent, "recorded": info["samples"], "rate_hz": info["rate_hz"],
+            "gaps": info["gaps"], "duplicates": info.get("duplicates", 0), "stale": info.get("stale", 0),
+            "drops": info["drops"],
+            "clock_offset_ms": None if clock is None else round(clock["offset_ns"] / 1e6, 3),
+            "clock_drift_ppm": None if clock is None else round(clock["drift_ppm"], 2),
+            "device_clock_start": info.get("device_clock_start"),
+            "clock_offset_vs_first_ms": info.get("clock_offset_vs_first_ms"),
+            "clock_offset_now_vs_first_ms": info.get("clock_offset_now_vs_first_ms")}
+
+
 def record_demo(streams_dir: Path, out: Path) -> dict:
     streams_dir = Path(streams_dir)
     links = Path(tempfile.mkdtemp(prefix="couch-demo-"))
@@ -87,12 +109,7 @@ def record_demo(streams_dir: Path, out: Path) -> dict:
         for pty in ptys:
             pty.close()
     summary = result["summary"]
-    devices = {}
-    for name, info in summary["devices"].items():
-        devices[name] = {"sent": expected.get(name), "recorded": info["samples"], "rate_hz": info["rate_hz"],
-                         "gaps": info["gaps"], "drops": info["drops"],
-                         "clock_offset_ms": None if not info.get("clock") else round(info["clock"]["offset_ns"] / 1e6, 3),
-                         "clock_drift_ppm": None if not info.get("clock") else round(info["clock"]["drift_ppm"], 2)}
+    devices = {name: _device_report(info, expected.get(name)) for name, info in summary["devices"].items()}
     return {"session": str(out), "duration_s": summary["duration_s"], "devices": devices,
             "all_samples_recorded": all(d["sent"] == d["recorded"] for d in devices.values()),
             "recovered": summary["recovered"], "problems": summary["problems"]}

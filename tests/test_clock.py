@@ -8,7 +8,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from core.errors import UsageError
-from ingest.clock import MAX_CANDIDATES, ClockEstimator, ClockSettings, theil_sen
+from ingest.clock import (
+    MAX_CANDIDATES,
+    ClockEstimator,
+    ClockSettings,
+    describe_device_clock,
+    readable_device_time,
+    readable_span,
+    theil_sen,
+)
 
 DEVICE_START_NS = 7_000_000_000  # the device clock reads 7 s when the session starts streaming
 OFFSET_NS = 123_456_789  # session minus device time at the first sample
@@ -193,3 +201,67 @@ def test_any_offset_and_drift_is_recovered_from_jitter_free_arrivals(offset_ns, 
     estimate = estimator.estimate()
     assert abs(estimate.offset_ns - offset_ns) <= 2
     assert abs(estimate.drift_ppm - drift_ppm) < 0.01
+
+
+# --- the first point and offsets for people -----------------------------------------------------
+
+RTC_START_NS = 1_717_243_200 * 10**9  # a board clock that keeps the date: 2024-06-01 12:00:00 UTC
+
+
+def test_the_first_point_is_kept_across_a_jump_and_read_against():
+    device, arrival, truth = arrivals(8.0, 100.0, seed=7)
+    half = len(device) // 2
+    device = device.copy()
+    device[half:] -= device[half] - 1_000_000  # the device reboots
+    estimator = ClockEstimator()
+    feed(estimator, device, arrival)
+    estimate = estimator.estimate()
+    assert estimate.jumps == 1
+    assert (estimate.first_device_ns, estimate.first_offset_ns) == (int(device[0]), int(arrival[0] - device[0]))
+    described = describe_device_clock(estimate.to_json())
+    assert described["device_clock_start"] == "7.000 s since the device clock's zero"
+    # the jump shows as itself: the device clock went back by about 11 s (7 s + 4 s), in ms
+    jump_ms = (truth[half] - device[half] - (truth[0] - device[0])) / 1e6
+    assert described["clock_offset_vs_first_ms"] == pytest.approx(jump_ms, abs=2.0)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(-10**6, 10**6), st.floats(-200.0, 200.0), st.integers(0, 2**31))
+def test_a_calendar_device_clock_is_fitted_to_the_nanosecond(offset_ns, drift_ppm, seed):
+    """Device times near 1.7e18 ns (a date): the fit works relative to its first point, so the float
+    resolution at 1.7e18 (256 ns) costs nothing."""
+    rng = np.random.default_rng(seed)
+    start = RTC_START_NS + int(rng.integers(0, 10**12))
+    device = start + np.arange(0, 4_000_000_000, 10_000_000, dtype=np.int64)
+    session = 2_000_000_000 + np.arange(0, 4_000_000_000, 10_000_000, dtype=np.int64)
+    arrival = session + offset_ns + np.round(drift_ppm * 1e-6 * (device - start)).astype(np.int64)
+    estimator = ClockEstimator()
+    feed(estimator, device, arrival)
+    estimate = estimator.estimate()
+    true_offset = 2_000_000_000 + offset_ns - start
+    assert abs(estimate.offset_ns - true_offset) <= 2
+    assert abs(estimate.drift_ppm - drift_ppm) < 0.01
+    assert abs(estimator.to_session(int(device[-1])) - int(arrival[-1])) <= 2
+    assert describe_device_clock(estimate.to_json())["clock_offset_vs_first_ms"] == pytest.approx(0.0, abs=1e-5)
+
+
+def test_readable_device_times_are_dates_for_calendar_clocks_and_spans_for_counters():
+    assert readable_device_time(RTC_START_NS + 250_000_000) == "2024-06-01 12:00:00.250 UTC (a calendar clock)"
+    assert readable_device_time(946_684_800 * 10**9) == "2000-01-01 00:00:00.000 UTC (a calendar clock)"
+    assert readable_device_time(0) == "0.000 s since the device clock's zero"
+    assert readable_device_time(429_494_729_600_000) == "4 d 23 h 18 min 14.730 s since the device clock's zero"
+    assert readable_span(61_500_000_000) == "1 min 1.500 s"
+    assert readable_span(3_600_000_000_000) == "1 h 0 min 0.000 s"
+    assert readable_span(-2_000_400) == "-0.002 s"
+
+
+def test_describe_device_clock_is_empty_without_a_clock_or_a_first_point():
+    empty = {"device_clock_start": None, "first_sample_offset_ns": None, "clock_offset_vs_first_ms": None,
+             "clock_offset_now_vs_first_ms": None}
+    assert describe_device_clock(None) == empty
+    assert describe_device_clock({"offset_ns": 0, "device_clock": False}, 5, 7) == empty
+    assert describe_device_clock({"offset_ns": 10}) == empty
+    given = describe_device_clock({"offset_ns": 1_500_000, "offset_now_ns": 2_000_000}, RTC_START_NS, 500_000)
+    assert given == {"device_clock_start": "2024-06-01 12:00:00.000 UTC (a calendar clock)",
+                     "first_sample_offset_ns": 500_000, "clock_offset_vs_first_ms": 1.0,
+                     "clock_offset_now_vs_first_ms": 1.5}

@@ -109,6 +109,51 @@ def test_sequence_tracker_survives_many_wraps_of_an_8_bit_counter():
     assert values == list(range(1000)) and t.gaps == 0
 
 
+def test_sequence_tracker_without_restart_after_keeps_a_restarted_counter_stale():
+    t = SequenceTracker(modulus=65536)
+    out = [t.observe(v) for v in (5000, 5001, 0, 1, 2, 3)]
+    assert out == [5000, 5001, None, None, None, None]
+    assert (t.stale, t.restarts, t.gaps) == (4, 0, 0)
+
+
+def test_sequence_tracker_takes_a_run_of_stale_packets_that_count_on_as_a_restart(caplog):
+    errors = ErrorCounts()
+    t = SequenceTracker(modulus=65536, restart_after=3, errors=errors, label="xbus mti")
+    with caplog.at_level("INFO", logger="devices"):
+        out = [t.observe(v) for v in (5000, 5001, 0, 1, 2, 3, 5)]
+    # 0 and 1 are stale (dropped, counted), 2 completes the run: the numbering goes on after 5001
+    assert out == [5000, 5001, None, None, 5002, 5003, 5005]
+    assert t.counts() == {"gaps": 1, "missing": 1, "duplicates": 0, "stale": 2, "restarts": 1}
+    assert errors == {"counter_restart": 1}
+    assert any("xbus mti: counter restart" in r.getMessage() for r in caplog.records)
+
+
+def test_sequence_tracker_does_not_restart_on_stale_packets_that_do_not_count_on():
+    t = SequenceTracker(modulus=65536, restart_after=3)
+    out = [t.observe(v) for v in (100, 101, 90, 50, 70, 30, 102)]
+    assert out == [100, 101, None, None, None, None, 102]
+    assert (t.stale, t.restarts, t.duplicates) == (4, 0, 0)
+
+
+def test_sequence_tracker_restart_survives_the_wrap_of_the_new_numbering():
+    t = SequenceTracker(modulus=256, restart_after=2)
+    out = [t.observe(v) for v in (200, 201, 100, 101)] + [t.observe(v % 256) for v in range(102, 400)]
+    assert out[:4] == [200, 201, None, 202]
+    assert out[4:] == list(range(203, 203 + 298)) and t.gaps == 0 and t.stale == 1
+
+
+def test_duplicates_and_stale_packets_are_logged_not_silent(caplog):
+    t = SequenceTracker(modulus=256, label="bno")
+    with caplog.at_level("DEBUG", logger="devices"):
+        [t.observe(v) for v in (1, 2, 2, 0)]
+        t.count_duplicate("board time 5 ms repeated")
+        t.count_stale("board time 3 ms before the last cycle")
+    messages = [r.getMessage() for r in caplog.records]
+    assert (t.duplicates, t.stale) == (2, 2)
+    assert sum("bno: duplicate packet" in m for m in messages) == 2
+    assert sum("bno: stale packet" in m for m in messages) == 2
+
+
 def test_error_counts_count_by_kind():
     e = ErrorCounts()
     e.count("checksum")

@@ -181,6 +181,18 @@ def test_the_demo_records_every_shipped_device_through_its_transport(tmp_path):
     assert set(report["devices"]) == set(KINDS)
     assert report["all_samples_recorded"], report["devices"]
     assert report["problems"] == []
+    devices = report["devices"]
+    assert all(d["duplicates"] == d["stale"] == 0 for d in devices.values())
+    # the board's RTC date and the MTi's SampleTimeFine count from far away: the estimate is kept as
+    # it is, and beside it the device clock's start in words and small offsets relative to it
+    board, mti = devices["witmotion"], devices["xbus"]
+    assert abs(board["clock_offset_ms"]) > 1e12 and abs(mti["clock_offset_ms"]) > 1e8
+    assert board["device_clock_start"].startswith("2024-06-01 12:00:00.000 UTC")
+    assert mti["device_clock_start"].endswith("since the device clock's zero")
+    for device in (board, mti):
+        # below the clock's jump threshold (0.5 s): the first sample's delay, and the drift of 4 s
+        assert abs(device["clock_offset_vs_first_ms"]) < 250 and abs(device["clock_offset_now_vs_first_ms"]) < 250
+    assert devices["slimevr"]["device_clock_start"] is None  # no device clock: placed at arrival
 
 
 def test_inspect_check_exits_1_on_a_truncated_session_and_2_on_a_file_that_is_not_one(tmp_path, capsys):

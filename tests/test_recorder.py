@@ -358,6 +358,28 @@ def test_counter_gaps_are_written_as_gap_events_with_their_count():
     assert sum(e["count"] for e in gaps) == 2 == gaps[-1]["total"] == stats.devices["suit"]["gaps"]
 
 
+def test_repeated_and_stale_datagrams_are_written_as_events_and_counted_in_the_stats():
+    port = free_udp_port()
+    writer = MemoryWriter()
+    recorder = Recorder([mvn_spec(port)], writer, status_interval_s=0.05)
+    recorder.start()
+    wait_open(recorder)
+    frames = mvn_frames(0.3)
+    # frame 19 arrives twice, frame 25 once more after frame 29: neither may become a second sample
+    sent = frames[:20] + [frames[19]] + frames[20:30] + [frames[25]] + frames[30:]
+    send_paced(sent, port, MVN_RATE_HZ, time.monotonic_ns())
+    wait_for(lambda: recorder.devices["suit"].stats.samples == len(frames))
+    stats = recorder.stop()
+    counters = [s.counter for _, s, _ in writer.samples]
+    assert counters == sorted(set(counters)) and len(counters) == len(frames)
+    suit = stats.devices["suit"]
+    assert (suit["duplicates"], suit["stale"], suit["gaps"]) == (1, 1, 0)
+    for kind in ("duplicate", "stale"):
+        events = [e for _, _, e in writer.events if e["type"] == kind]
+        assert sum(e["count"] for e in events) == 1 == events[-1]["total"]
+    assert '"duplicates": 1' in writer.finished_with["stats"]["suit"]
+
+
 def test_run_records_for_the_duration_and_reports_status_lines():
     port = free_udp_port()
     writer = MemoryWriter()

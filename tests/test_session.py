@@ -505,6 +505,97 @@ def test_summarize_reports_counts_rates_gaps_drops_clock_and_metadata(tmp_path):
     json.dumps(summary)  # what inspect prints
 
 
+RTC_START_NS = 1_717_243_200 * 10**9  # a WitMotion board's clock: 2024-06-01 12:00:00 UTC, as ns since 1970
+SAMPLE_TIME_FINE_START_NS = ((1 << 32) - 20_000) * 100_000  # an MTi's SampleTimeFine 2 s before its u32 wrap
+
+
+def record_clocked(writer: SessionWriter, device_id: str, kind: str, device_start_ns: int, *, first_delay_ns: int,
+                   drift_ppm: float, count: int = 200, period_ns: int = 10 * MS) -> tuple[int, int]:
+    """Samples placed by a real ClockEstimator, as the recorder does: the device clock starts at
+    ``device_start_ns``, the first sample arrives ``first_delay_ns`` late, later ones 0.2 ms late.
+    Returns the first sample's (device time, arrival); writes the final estimate as "clock" metadata."""
+    from ingest.clock import ClockEstimator
+
+    estimator = ClockEstimator()
+    writer.add_device(device_id, kind)
+    start_ns = 1_000 * MS  # the device's first sample reaches the session one second in
+    for i in range(count):
+        device = device_start_ns + i * period_ns
+        arrival = start_ns + round(i * period_ns * (1 + drift_ppm * 1e-6)) + (first_delay_ns if i == 0 else 200_000)
+        sample = dataclasses.replace(imu_sample(i, 0, device_id), device_kind=kind, device_time_ns=device,
+                                     session_time_ns=estimator.place(device, arrival))
+        writer.write_sample(device_id, sample, arrival)
+    writer.finish(final_metadata={"clock": {device_id: json.dumps(estimator.estimate().to_json())}})
+    return device_start_ns, start_ns + first_delay_ns
+
+
+@pytest.mark.parametrize("device_start_ns, readable", [
+    (RTC_START_NS, "2024-06-01 12:00:00.000 UTC (a calendar clock)"),
+    (SAMPLE_TIME_FINE_START_NS, "4 d 23 h 18 min 14.730 s since the device clock's zero"),
+])
+def test_a_device_clock_far_from_the_session_gets_a_readable_start_and_small_relative_offsets(
+        tmp_path, device_start_ns, readable):
+    path = tmp_path / "s.mcap"
+    device, arrival = record_clocked(SessionWriter(path), "board", "witmotion", device_start_ns,
+                                     first_delay_ns=3 * MS, drift_ppm=20.0)
+    board = summarize(open_session(path))["devices"]["board"]
+    assert board["clock"]["offset_ns"] < -400_000 * 10**9  # the estimate is kept as it is: huge
+    assert board["device_clock_start"] == readable
+    assert board["first_sample_offset_ns"] == arrival - device
+    # the first sample came 3 ms late, the others 0.2 ms: the fit sits about 2.8 ms below it
+    assert board["clock_offset_vs_first_ms"] == pytest.approx(-2.8, abs=0.1)
+    # plus 20 ppm over the 1.99 s of the recording
+    drift_ms = board["clock_offset_now_vs_first_ms"] - board["clock_offset_vs_first_ms"]
+    assert drift_ms == pytest.approx(20e-6 * 1990, abs=0.005)
+    json.dumps(board)
+
+
+def test_a_clock_estimate_without_its_first_point_is_read_against_the_first_sample_in_the_file(tmp_path):
+    path = tmp_path / "s.mcap"
+    writer = SessionWriter(path)
+    writer.add_device("imu", "xbus")
+    for i in range(10):
+        sample = dataclasses.replace(imu_sample(i, 0), device_time_ns=RTC_START_NS + i * 10 * MS,
+                                     session_time_ns=500 * MS + i * 10 * MS)
+        writer.write_sample("imu", sample, sample.session_time_ns)
+    first_offset = 500 * MS - RTC_START_NS
+    writer.write_clock("imu", 600 * MS, {"offset_ns": first_offset - 1_500_000, "drift_ppm": 0.0,
+                                         "offset_now_ns": first_offset - 1_000_000})  # written before first_*
+    writer.finish()
+    imu = summarize(open_session(path))["devices"]["imu"]
+    assert imu["device_clock_start"].startswith("2024-06-01 12:00:00.000 UTC")
+    assert imu["first_sample_offset_ns"] == first_offset
+    assert (imu["clock_offset_vs_first_ms"], imu["clock_offset_now_vs_first_ms"]) == (-1.5, -1.0)
+
+
+def test_a_device_without_a_clock_has_no_clock_start(tmp_path):
+    path = tmp_path / "s.mcap"
+    writer = SessionWriter(path)
+    writer.add_device("tracker", "slimevr")
+    writer.write_sample("tracker", dataclasses.replace(imu_sample(0, 5 * MS, "tracker"), device_kind="slimevr",
+                                                       device_time_ns=None), 5 * MS)
+    writer.finish(final_metadata={"clock": {"tracker": json.dumps({"offset_ns": 0, "drift_ppm": 0.0,
+                                                                   "device_clock": False})}})
+    tracker = summarize(open_session(path))["devices"]["tracker"]
+    assert tracker["device_clock_start"] is None and tracker["first_sample_offset_ns"] is None
+    assert tracker["clock_offset_vs_first_ms"] is None and tracker["clock_offset_now_vs_first_ms"] is None
+
+
+def test_summarize_counts_duplicates_and_stale_packets_from_the_stats_or_else_the_events(tmp_path):
+    path = tmp_path / "s.mcap"
+    writer = SessionWriter(path)
+    writer.add_device("a", "xbus")
+    writer.add_device("b", "xbus")
+    for device_id in ("a", "b"):
+        writer.write_event(device_id, 10 * MS, {"type": "duplicate", "count": 2, "total": 2})
+        writer.write_event(device_id, 20 * MS, {"type": "stale", "count": 1, "total": 1})
+        writer.write_event(device_id, 30 * MS, {"type": "duplicate", "count": 1, "total": 3})
+    writer.finish(final_metadata={"stats": {"a": json.dumps({"duplicates": 7, "stale": 5})}})
+    devices = summarize(open_session(path))["devices"]
+    assert (devices["a"]["duplicates"], devices["a"]["stale"]) == (7, 5)  # the recorder's final counts
+    assert (devices["b"]["duplicates"], devices["b"]["stale"]) == (3, 1)  # a killed recorder: the events
+
+
 def test_check_reports_messages_out_of_order_and_undecodable_samples(tmp_path):
     path = tmp_path / "s.mcap"
     writer = SessionWriter(path)

@@ -53,6 +53,12 @@ QUAT = packet(0x59, bytes.fromhex("0040 0040 0040 0040"))  # 0.5, 0.5, 0.5, 0.5
 TIME = packet(0x50, bytes.fromhex("18 06 01 0C 00 00 F401"))  # 2024-06-01 12:00:00.500
 
 
+def time_at(ms: int) -> bytes:
+    """A 0x50 packet ``ms`` after 2024-06-01 12:00:00: successive cycles need their own board time
+    (a cycle repeating the last one's time is a duplicate and is dropped)."""
+    return packet(0x50, struct.pack("<6BH", 24, 6, 1, 12, 0, ms // 1000, ms % 1000))
+
+
 def test_hand_built_checksum_is_low_byte_of_sum():
     # 55 51 00 40 00 C0 00 08 D0 09: 0x55+0x51+0x40+0xC0+0x08+0xD0+0x09 = 0x287 -> 0x87
     assert ACC[-1] == 0x87
@@ -160,8 +166,9 @@ def test_time_packet_starts_a_new_cycle():
 
 
 def test_lost_packet_counts_incomplete_cycle_and_keeps_the_rest():
-    cycle = TIME + ACC + GYRO + ANGLE
-    items, decoder = decode(cycle + cycle + TIME + ACC + ANGLE + cycle, ahrs=False)
+    def cycle(k):
+        return time_at(500 + 10 * k) + ACC + GYRO + ANGLE
+    items, decoder = decode(cycle(0) + cycle(1) + time_at(520) + ACC + ANGLE + cycle(3), ahrs=False)
     samples = [i for i in items if isinstance(i, Sample)]
     assert len(samples) == 4
     assert decoder.errors["incomplete_cycle"] == 1
@@ -356,12 +363,16 @@ def test_bit_flips_never_raise_or_emit_bad_values(flips):
 
 
 def test_a_short_cycle_is_a_loss_but_the_same_short_cycle_twice_is_a_new_configuration():
-    full, short = TIME + ACC + GYRO + ANGLE, TIME + ACC
-    items, decoder = decode(full + full + short + full + short + full, ahrs=False)
+    def full(k):
+        return time_at(10 * k) + ACC + GYRO + ANGLE
+
+    def short(k):
+        return time_at(10 * k) + ACC
+    items, decoder = decode(full(0) + full(1) + short(2) + full(3) + short(4) + full(5), ahrs=False)
     f, s = "0x50+0x51+0x52+0x53", "0x50+0x51"
     assert [i.message for i in items] == [f, f, s, f, s, f]
     assert decoder.errors["incomplete_cycle"] == 2
     decoder = wit.Decoder(ahrs=False)
-    assert len(decoder.feed(full + full + short + short)) == 3  # the second short cycle is still open
+    assert len(decoder.feed(full(0) + full(1) + short(2) + short(3))) == 3  # the second short cycle is still open
     # the third short cycle closes the second, which is learnt, and then closes at its own last packet
-    assert len(decoder.feed(short)) == 2 and decoder.finish() == []
+    assert len(decoder.feed(short(4))) == 2 and decoder.finish() == []

@@ -16,9 +16,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+import cli
 from core.errors import UsageError
 from core.samples import DeviceMessage, Sample
 from devices import xbus
+from devices.captures import write_serial
+from devices.decoding import decode_capture
+from devices.registry import KINDS
 from sim.segment_motion import generate_motion
 
 S2 = math.sqrt(0.5)
@@ -265,6 +269,17 @@ def test_counter_gap_and_duplicate_are_tracked():
     out, dec = decode_all(typical_frame(10) + typical_frame(10) + typical_frame(13))
     assert [s.counter for s in out] == [10, 13]
     assert dec.gaps == 1 and dec.tracker.missing == 2 and dec.tracker.duplicates == 1
+    assert (dec.duplicates, dec.stale) == (1, 0)
+
+
+def test_a_reset_mti_whose_packet_counter_starts_again_is_followed_after_three_packets():
+    first = xbus.encode_motion(MOTION, counter_start=5000)[:50]
+    again = xbus.encode_motion(MOTION, counter_start=0)[:50]  # the MTi was reset: its counter restarts
+    out, dec = decode_all(b"".join(u for _, u in first + again))
+    counters = [s.counter for s in samples(out)]
+    # the first two of the new numbering are stale (dropped, counted), the third confirms the restart
+    assert counters == list(range(5000, 5050)) + list(range(5050, 5098))
+    assert dec.errors == {"counter_restart": 1} and (dec.stale, dec.duplicates, dec.gaps) == (2, 0, 0)
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
@@ -490,6 +505,28 @@ def test_bad_output_configuration_is_a_usage_error():
 
 # ---- encode_motion: the shipped streams ----------------------------------------------------------
 MOTION = generate_motion(duration_s=0.5, rate_hz=400.0)
+
+
+def test_a_repeated_and_a_stale_frame_are_counted_in_the_decode_summary_and_emitted_once(tmp_path, capsys):
+    units = [u for _, u in xbus.encode_motion(MOTION)]
+    lost = units[:40] + units[41:]  # frame 40 lost on the wire: one gap
+    # ... and frame 10 repeated right after itself, frame 20 arriving again after frame 30
+    damaged = lost[:11] + [lost[10]] + lost[11:31] + [lost[20]] + lost[31:]
+    summaries = []
+    for name, stream in (("lost", lost), ("damaged", damaged)):
+        path = tmp_path / f"{name}.bin"
+        write_serial(path, b"".join(stream))
+        decoding = decode_capture(KINDS["xbus"], path)
+        counters = [i.counter for i in decoding if isinstance(i, Sample)]
+        assert len(counters) == len(set(counters)) == len(units) - 1  # each sample once, none lost
+        assert counters == sorted(counters)
+        summaries.append(decoding.summary())
+    assert summaries[0] == {"samples": len(units) - 1, "messages": 0, "errors": {}, "gaps": 1,
+                            "duplicates": 0, "stale": 0}
+    assert summaries[1] == dict(summaries[0], duplicates=1, stale=1)  # the gap counted as before
+    assert cli.main(["decode", "--device", "xbus", str(tmp_path / "damaged.bin")]) == 0
+    printed = json.loads(capsys.readouterr().err.strip().splitlines()[-1])
+    assert printed == summaries[1]
 
 
 @pytest.mark.parametrize("precision", ["float32", "fp1220", "fp1632", "float64"])
