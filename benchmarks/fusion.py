@@ -54,7 +54,12 @@ from body.motion import Motion  # noqa: E402
 from body.sampling import slerp  # noqa: E402
 from fusion.one_euro import one_euro, one_euro_rotations  # noqa: E402
 
-REAL_TAKE = ROOT.parent / "shared" / "data" / "real" / "xsens_upperbody_take.mvnx"
+REAL = ROOT.parent / "shared" / "data" / "real"
+REAL_TAKE = REAL / "xsens_upperbody_take.mvnx"
+CMU_CLIPS = (REAL / "cmu" / "14_27.bvh", REAL / "cmu" / "07_01.bvh")
+PLANTED_TARGET_CM = 1.0
+ENDS_TARGET = 1.5  # mean error over the first and last ENDS_FRAMES at most this times the take's median
+ENDS_FRAMES = 10
 SKATING_TARGET_CM = 0.5
 OFFSET_TARGET_MS = 5.0
 JITTER_TOLERANCE = 0.10
@@ -66,6 +71,13 @@ ONE_EURO_BETA = (0.0, 0.5, 2.0, 8.0)
 ONE_EURO_D_CUTOFF_HZ = 1.0
 # The real take lasts 1.9 s: shorter occlusions than the default 0.5-2 s, else nothing would be left.
 REAL_TAKE_KINECT = KinectDefects(occluded_runs=1, occluded_s=(0.2, 0.3))
+# The two noise settings of the real motions (issue 10): the benchmark's own Kinect defects (occlusions
+# scaled to the take), and plain per-frame noise of 3 deg and 1.5 cm with a 0.1-0.5 s offset.
+REAL_NOISE = {
+    "default": lambda duration, rng: KinectDefects(occluded_runs=int(duration // 20), occluded_s=(0.2, 0.6)),
+    "3deg-1.5cm": lambda duration, rng: KinectDefects(position_jitter_cm=1.5, rotation_jitter_deg=3.0, occluded_runs=0,
+                                                      bad_fit_fraction=0.0, time_offset_s=float(rng.uniform(0.1, 0.5))),
+}
 
 
 def _r(x, digits: int = 3):
@@ -99,6 +111,10 @@ def score(joints: np.ndarray, poses: np.ndarray, time: np.ndarray, truth: Motion
     j, p, t, u = joints[inside], poses[inside], time[inside], use[inside]
     contacts = at.foot_contacts & u[:, None]
     jitter = _jerk_over_runs(j, t, u) / _jerk_over_runs(at.joints, t, u)
+    per_frame = np.linalg.norm(j - at.joints, axis=-1).mean(axis=1) * 100.0
+    scored = per_frame[u]
+    ends = (max(float(scored[:ENDS_FRAMES].mean()), float(scored[-ENDS_FRAMES:].mean())) / float(np.median(scored))
+            if scored.size > 4 * ENDS_FRAMES else float("nan"))
     return {
         "frames": int(time.shape[0]), "frames_scored": int(u.sum()),
         "frames_excluded": int(time.shape[0] - u.sum()),
@@ -107,7 +123,35 @@ def score(joints: np.ndarray, poses: np.ndarray, time: np.ndarray, truth: Motion
         "foot_skating_cm": _r(metrics.foot_skating_cm(j, contacts)),
         "foot_slide_speed_cm_s": _r(metrics.foot_slide_speed_cm_s(j, contacts, t)),
         "jitter_ratio": _r(jitter),
+        "ends_ratio": _r(ends),
+        "planted_max_deviation_cm": _r(_planted_deviation_cm(j, contacts)),
     }
+
+
+def _planted_deviation_cm(joints: np.ndarray, contacts: np.ndarray) -> float:
+    """The largest distance of a foot joint from its mean over a true contact run (cm), over all runs."""
+    from body.contacts import contact_points
+
+    feet = contact_points(joints)
+    worst = 0.0
+    for k in range(contacts.shape[1]):
+        for a, b in metrics.contact_runs(contacts[:, k]):
+            if b - a >= 2:
+                pts = feet[a:b, k]
+                worst = max(worst, float(np.linalg.norm(pts - pts.mean(0), axis=1).max()))
+    return 100.0 * worst
+
+
+def rigidly_aligned(joints: np.ndarray, truth_joints: np.ndarray) -> np.ndarray:
+    """``joints`` moved by the rotation and translation that bring them closest to the truth's (Kabsch
+    over every joint and frame): the best the inertial input could be placed, its own errors left."""
+    a = joints.reshape(-1, 3)
+    b = truth_joints.reshape(-1, 3)
+    ca, cb = a.mean(0), b.mean(0)
+    u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return ((a - ca) @ r.T + cb).reshape(joints.shape)
 
 
 def _bridge(values: np.ndarray, time: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -182,7 +226,7 @@ def _fuse(capture: SimulatedCapture, online: bool):
 
 def _targets(fused: dict, imu: dict, kinect: dict, offset_error_ms: float | None) -> dict:
     mp, an = fused["mpjpe_cm"], fused["joint_angle_error_deg"]
-    best_mp = min(v for v in (imu["mpjpe_cm"], kinect["mpjpe_cm"]) if v is not None)
+    best_mp = min(v for v in (imu["mpjpe_cm"], kinect["mpjpe_cm"], imu.get("optimal_mpjpe_cm")) if v is not None)
     best_an = min(v for v in (imu["joint_angle_error_deg"], kinect["joint_angle_error_deg"]) if v is not None)
     jit, sk = fused["jitter_ratio"], fused["foot_skating_cm"]
     return {
@@ -193,6 +237,11 @@ def _targets(fused: dict, imu: dict, kinect: dict, offset_error_ms: float | None
                         if offset_error_ms is not None else {"value": None, "target": "not measured: the offset was given"}),
         "jitter": _check(jit, f"within {JITTER_TOLERANCE:.0%} of the truth's (ratio 1)",
                          jit is not None and abs(jit - 1.0) <= JITTER_TOLERANCE),
+        "ends": _check(fused["ends_ratio"], f"first/last {ENDS_FRAMES} frames <= {ENDS_TARGET}x the median error",
+                       fused["ends_ratio"] is not None and fused["ends_ratio"] <= ENDS_TARGET),
+        "planted_feet": _check(fused["planted_max_deviation_cm"], f"<= {PLANTED_TARGET_CM} cm on true contact runs",
+                               fused["planted_max_deviation_cm"] is not None
+                               and fused["planted_max_deviation_cm"] <= PLANTED_TARGET_CM),
     }
 
 
@@ -204,6 +253,8 @@ def evaluate(capture: SimulatedCapture, quick: bool, log) -> dict:
                      "contact_share": _r(float(truth.foot_contacts.mean()))},
            "true_time_offset_s": capture.true_time_offset_s}
     methods = {"imu": score(imu.joints, imu.smpl_poses, imu.time, truth)}
+    at_imu = interpolate_motion(truth, np.clip(imu.time, truth.time[0], truth.time[-1]))
+    methods["imu_optimal_alignment"] = score(rigidly_aligned(imu.joints, at_imu.joints), imu.smpl_poses, imu.time, truth)
     km = capture.fits.to_motion(capture.skeleton)
     methods["kinect"] = score(km.joints, km.smpl_poses, km.time, truth, capture.fits.valid)
     methods["kinect"]["bad_fit_frames"] = int(capture.kinect_bad_fit.sum())
@@ -222,7 +273,10 @@ def evaluate(capture: SimulatedCapture, quick: bool, log) -> dict:
         entry["time_offset_error_ms"] = _r(err_ms)
         entry["time_offset"] = offset_how
         entry["seconds"] = _r(seconds, 2)
-        entry["targets"] = _targets(entry, methods["imu"], methods["kinect"], err_ms)
+        entry["time_sync_confidence"] = _r(result.sync.confidence)
+        entry["targets"] = _targets(entry, {**methods["imu"],
+                                            "optimal_mpjpe_cm": methods["imu_optimal_alignment"]["mpjpe_cm"]},
+                                    methods["kinect"], err_ms)
         methods[name] = entry
         if online:
             online_ms = result.report.get("solver", {}).get("per_frame_ms")
@@ -289,6 +343,41 @@ def _cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
+def real_motions(quick: bool, seed: int, log) -> dict:
+    """The CMU clips and the Xsens take at both REAL_NOISE settings (skipped, saying why, where absent)."""
+    from dataclasses import replace
+
+    from body.contacts import motion_contacts
+    from body.retarget import skeleton_from_motion
+    from ingest.motion_files import read_motion
+
+    out = {}
+    rng = np.random.default_rng(seed + 31)
+    sources = []
+    for clip in CMU_CLIPS:
+        if not clip.is_file():
+            out[f"cmu {clip.stem}"] = {"skipped": f"{clip} not found (the ../shared folder beside the project is absent)"}
+            continue
+        motion = read_motion(clip).resample(60.0)
+        # optical capture carries no contacts: the truth's come from its own feet (body.contacts)
+        motion = replace(motion, foot_contacts=motion_contacts(motion).contacts, contact_source="detected on the truth")
+        sources.append((f"cmu {clip.stem}", motion, skeleton_from_motion(motion)))
+    if REAL_TAKE.is_file():
+        motion, skeleton = real_take(REAL_TAKE)
+        sources.append(("xsens take", motion, skeleton))
+    for name, motion, skeleton in sources:
+        duration = float(motion.time[-1] - motion.time[0])
+        for noise, make in REAL_NOISE.items():
+            label = f"{name} ({noise})"
+            log(f"{label} ...")
+            try:
+                capture = simulate_capture(motion, kinect=make(duration, rng), seed=seed, skeleton=skeleton)
+                out[label] = evaluate(capture, True, log)
+            except Exception as exc:  # a failure is a result
+                out[label] = {"error": f"{type(exc).__name__}: {exc}"}
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="a 30 s truth, a smaller One Euro grid, speed at 1 and 5 min")
@@ -318,6 +407,7 @@ def main() -> None:
             truths["real take (xsens_upperbody_take.mvnx)"] = {"error": f"{type(exc).__name__}: {exc}"}
     else:
         truths["real take"] = {"skipped": f"{REAL_TAKE} not found (the ../shared folder beside the project is absent)"}
+    truths.update(real_motions(args.quick, args.seed, log))
     result = {"benchmark": "fusion",
               "machine": f"{_cpu_name()}, {os.cpu_count()} cores, "
                          f"Python {platform.python_version()}, {os.environ['OMP_NUM_THREADS']} BLAS threads",

@@ -90,8 +90,9 @@ class SmoothingWeights:
     acceleration: s^4 per m^2 (Eq. 1 second term, on joint acceleration).
     """
 
-    # Chosen on benchmarks/fusion.py (120 s of simulated sitting and standing, README "Fusion"): of the
-    # settings that keep the fused jerk within 10% of the truth's, the one with the lowest joint error.
+    # Chosen on benchmarks/fusion.py (README "Fusion"): rotation_data, position_data, foot_contact and
+    # rotation_smoothness on 120 s of simulated sitting and standing (of the settings that kept the fused
+    # jerk within 10% of the truth's, the lowest joint error); acceleration on real motion (below).
     rotation_data: float = 400.0  # ~ (1 / 3 deg)^2: an inertial local rotation is good to a few degrees
     # ~ (1 / 30 cm)^2 per joint and frame: the Kinect placement jitters by centimetres at 30 Hz; summed over
     # the torso joints and a second of frames it still holds the body where the fits put it
@@ -99,8 +100,11 @@ class SmoothingWeights:
     foot_contact: float = 10000.0  # ~ (1 / 1 cm)^2: planted feet stay within a centimetre
     # the inertial rotations are smooth already: this only steadies the joints the Kinect carries
     rotation_smoothness: float = 0.01
-    # with position_data: a low-pass of the placement at about (10 * 9 joints / 0.01)^(1/4) = 10 rad/s, 1.5 Hz
-    acceleration: float = 1e-2
+    # with position_data: a low-pass of the placement at about (10 * 9 joints / 0.001)^(1/4) = 17 rad/s,
+    # 2.8 Hz. Chosen on real motion (README "Fusion"): on the choosing half (CMU 14_27, the procedural
+    # capture) 1e-3 had the lowest mean joint error with planted feet <= 0.5 cm of skating; 1e-2, tuned
+    # on the procedural motion alone, smoothed a real walk's steps away (2.0 cm against 1.2 cm)
+    acceleration: float = 1e-3
 
     def __post_init__(self) -> None:
         for name in ("rotation_data", "position_data", "foot_contact", "rotation_smoothness", "acceleration"):

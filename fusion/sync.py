@@ -24,7 +24,8 @@ group is scaled to unit total variance on each side, so the two groups weigh the
 are correlated together: one masked normalised cross-correlation over all of them (the covariance
 summed over the channels over the sum of the variances, each term taken over the frames both
 systems have at that lag), computed with FFTs on a uniform grid finer than the Kinect rate
-(200 Hz: 5 ms steps) and refined below one step by a parabola through the peak and its neighbours.
+(200 Hz: 5 ms steps; 50 Hz for takes of LONG_TAKE_S or more) and refined below one step by a
+parabola through the peak and its neighbours.
 Invalid or missing Kinect frames are masked out of every sum, never counted as zeros. A lag is only
 considered where the two overlap by at least MIN_OVERLAP_S and by OVERLAP_FRACTION of the shorter
 sequence: the search range follows the take.
@@ -53,7 +54,7 @@ runner-up peaks (``candidates``) for the report.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from itertools import pairwise
 
 import numpy as np
@@ -102,10 +103,12 @@ DRIFT_AGREEMENT_S = 0.010  # a window further than this from the fitted line dis
 MIN_WINDOW_CONFIDENCE = 0.2  # a window whose own peak is weaker than this does not vote
 MAX_DRIFT = 2e-3  # 2000 ppm: far beyond any quartz clock; a larger fitted slope is an artefact
 REFINE_SEARCH_S = 0.1  # the final, drift-corrected pass searches +-this around the line's offset
-COARSE_MIN_S = 120.0  # takes this long are searched coarse to fine (shorter ones on the fine grid only)
-COARSE_GRID_HZ = 50.0  # the coarse grid: 20 ms steps, each peak refined by its parabola
-LONG_GRID_HZ = 100.0  # the fine grid of a long take (its offset is determined over many movements)
-FINE_SEARCH_S = 0.25  # the fine search around the coarse peak
+# A take this long is correlated on a LONG_GRID_HZ grid: the low-passed signals hold nothing above a
+# few Hz, the parabola refines each peak well below a step, and its offset rests on many movements.
+# On a 10-minute capture (benchmarks/fusion.py) the offset error went from -0.19 to -0.16 ms, the time
+# from 3.0 to 1.0 s.
+LONG_TAKE_S = 120.0
+LONG_GRID_HZ = 50.0
 
 
 @dataclass(frozen=True)
@@ -236,17 +239,6 @@ def _central_difference(t: np.ndarray, x: np.ndarray) -> np.ndarray:
     return np.where(linked[:, None], d, np.nan)
 
 
-def _continuous_quaternions(local: np.ndarray) -> np.ndarray:
-    """(T, J, 3, 3) rotations -> (T, J, 4) quaternions with each joint's sign kept continuous in time
-    (q and -q are one rotation; a smoothing filter must not average the two)."""
-    from core.rotations import matrix_to_quat
-
-    q = matrix_to_quat(local)
-    dots = np.sum(q[1:] * q[:-1], axis=-1)
-    flips = np.concatenate([np.ones((1,) + dots.shape[1:]), np.cumprod(np.where(dots < 0, -1.0, 1.0), axis=0)])
-    return q * flips[..., None]
-
-
 def sync_channels(time_s: np.ndarray, local_rotations: np.ndarray, valid: np.ndarray | None = None,
                   joints: np.ndarray | None = None, *, rotation_joints=DEFAULT_SYNC_JOINTS,
                   limb_joints=DEFAULT_LIMB_JOINTS, sigma_s: float = LOWPASS_SIGMA_S) -> np.ndarray:
@@ -259,16 +251,18 @@ def sync_channels(time_s: np.ndarray, local_rotations: np.ndarray, valid: np.nda
     r = np.asarray(local_rotations, dtype=np.float64)
     ok = np.ones(t.size, bool) if valid is None else np.asarray(valid, bool)
     ok = ok & np.all(np.isfinite(r), axis=(1, 2, 3))
-    # unobserved frames hold the identity for the conversion; the low-pass leaves them out
-    rot = np.where(ok[:, None, None, None], r[:, list(rotation_joints)], np.eye(3))
-    q = _lowpass(t, _continuous_quaternions(rot).reshape(t.size, -1), ok, sigma_s).reshape(t.size, -1, 4)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    # The rotation matrices' nine entries are low-passed as they are: a mean of nearby rotations stays
+    # within rounding of a rotation for the few degrees a 0.06 s kernel spans, and the angle between
+    # two rotations is 2 asin(|Ra - Rb|_F / sqrt 8) (stable for small angles). Unlike quaternions, no
+    # sign to keep continuous and no conversion (a third of the sync's time on an hour's take).
+    rot = np.where(ok[:, None, None, None], r[:, list(rotation_joints)], 0.0).reshape(t.size, -1)
+    m = _lowpass(t, rot, ok, sigma_s).reshape(t.size, -1, 9)
     n = t.size
     prev_i = np.concatenate([[0], np.arange(n - 1)])
     next_i = np.concatenate([np.arange(1, n), [n - 1]])
-    chord = np.linalg.norm(q[next_i] - q[prev_i], axis=-1)  # NaN propagates from unobserved frames
+    chord = np.linalg.norm(m[next_i] - m[prev_i], axis=-1)  # NaN propagates from unobserved frames
     with np.errstate(invalid="ignore"):
-        angle = 4.0 * np.arcsin(np.clip(chord / 2.0, 0.0, 1.0))
+        angle = 2.0 * np.arcsin(np.clip(chord / np.sqrt(8.0), 0.0, 1.0))
     speed = angle / (t[next_i] - t[prev_i])[:, None]
     link = np.diff(t) <= _gap_limit(t)
     speed[~(np.concatenate([[True], link]) & np.concatenate([link, [True]]))] = np.nan
@@ -302,24 +296,44 @@ def _normalise_group(x: np.ndarray) -> np.ndarray:
     return centred / np.sqrt(total) if total > 0 else centred
 
 
-def _to_grid(t: np.ndarray, x: np.ndarray, start: float, step: float, count: int) -> tuple[np.ndarray, np.ndarray]:
-    """Samples x (T, J) at times t, linearly interpolated onto start + step * arange(count).
+@dataclass(frozen=True)
+class _Signal:
+    """A sequence's channels ready for gridding: times (T,), values (C, T) with 0 where not finite,
+    finite (T,) every channel finite, link (T-1,) no time gap between neighbours. Prepared once and
+    gridded by every search (an hour's take is searched a dozen times)."""
 
-    Returns (values (J, count) with 0 where masked, mask (count,) float): a grid point is masked
-    unless both samples around it are finite in every joint and no time gap lies between them.
+    t: np.ndarray
+    values: np.ndarray
+    finite: np.ndarray
+    link: np.ndarray
+
+    @classmethod
+    def of(cls, t: np.ndarray, x: np.ndarray) -> "_Signal":
+        finite = np.all(np.isfinite(x), axis=1)
+        return cls(t, np.ascontiguousarray(np.where(finite[:, None], x, 0.0).T), finite,
+                   np.diff(t) <= _gap_limit(t))
+
+    def at_times(self, t: np.ndarray) -> "_Signal":
+        return _Signal(t, self.values, self.finite, np.diff(t) <= _gap_limit(t))
+
+
+def _to_grid(sig: _Signal, start: float, step: float, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """The signal linearly interpolated onto start + step * arange(count).
+
+    Returns (values (C, count) with 0 where masked, mask (count,) float): a grid point is masked
+    unless both samples around it are finite in every channel and no time gap lies between them.
     """
+    t = sig.t
     g = start + step * np.arange(count)
     left = np.searchsorted(t, g, side="right") - 1
     inside = (left >= 0) & (left < t.size - 1)
     exact_end = (left == t.size - 1) & (g == t[-1])
     left = np.clip(np.where(exact_end, t.size - 2, left), 0, t.size - 2)
     inside |= exact_end
-    finite = np.all(np.isfinite(x), axis=1)
-    link = np.diff(t) <= _gap_limit(t)
-    mask = inside & finite[left] & finite[left + 1] & link[left]
-    w = np.clip((g - t[left]) / (t[left + 1] - t[left]), 0.0, 1.0)[:, None]
-    values = np.where(mask[:, None], (1.0 - w) * np.nan_to_num(x[left]) + w * np.nan_to_num(x[left + 1]), 0.0)
-    return np.ascontiguousarray(values.T), mask.astype(np.float64)
+    mask = inside & sig.finite[left] & sig.finite[left + 1] & sig.link[left]
+    w = np.where(mask, np.clip((g - t[left]) / (t[left + 1] - t[left]), 0.0, 1.0), 0.0)
+    values = sig.values[:, left] * np.where(mask, 1.0 - w, 0.0) + sig.values[:, left + 1] * w
+    return values, mask.astype(np.float64)
 
 
 def _masked_ncc(a: np.ndarray, ma: np.ndarray, b: np.ndarray, mb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -414,16 +428,17 @@ def _uncertainty(values: np.ndarray, k: int, step: float, rho1: float, overlap_s
     return float(UNCERTAINTY_SCALE * width * np.sqrt((1.0 - rho * rho) / (rho * rho * n))), width
 
 
-def _search(imu_t, imu_x, kin_t, kin_x, lo: float, hi: float, step: float, min_count: int,
+def _search(imu: _Signal, kin: _Signal, lo: float, hi: float, step: float, min_count: int,
             span: tuple[float, float] | None = None) -> _Peak | None:
-    """The best offset tau in [lo, hi] (kinect = imu + tau) between imu_x (Ti, J) and kin_x (Tk, J),
-    over IMU times in ``span`` (default: all). None when no lag has min_count grid points in common."""
+    """The best offset tau in [lo, hi] (kinect = imu + tau) between the two signals, over IMU times in
+    ``span`` (default: all). None when no lag has min_count grid points in common."""
+    imu_t, kin_t = imu.t, kin.t
     i0, i1 = (imu_t[0], imu_t[-1]) if span is None else span
     i0, i1 = max(i0, imu_t[0]), min(i1, imu_t[-1])
     if i1 <= i0:
         return None
     na = int(np.floor((i1 - i0) / step)) + 1
-    a, ma = _to_grid(imu_t, imu_x, i0, step, na)
+    a, ma = _to_grid(imu, i0, step, na)
     # the Kinect grid: only the part that some lag in [lo, hi] can reach, on the IMU grid's phase + lo
     base = i0 + lo
     first = max(0, int(np.floor((kin_t[0] - base) / step)))
@@ -431,7 +446,7 @@ def _search(imu_t, imu_x, kin_t, kin_x, lo: float, hi: float, step: float, min_c
     if last <= first:
         return None
     q0 = base + first * step
-    b, mb = _to_grid(kin_t, kin_x, q0, step, last - first + 1)
+    b, mb = _to_grid(kin, q0, step, last - first + 1)
     ncc, count = _masked_ncc(a, ma, b, mb)
     n = ncc.size
     lags = np.arange(int(np.ceil((lo - (q0 - i0)) / step - 1e-9)), int(np.floor((hi - (q0 - i0)) / step + 1e-9)) + 1)
@@ -526,8 +541,8 @@ def estimate_time_sync(imu_time, imu_local_rotations, fit_time, fit_local_rotati
         if rows.shape[0] < 3 or float(np.max(np.std(rows, axis=0))) < MOTIONLESS_RAD_S:
             raise InputError(f"{what}: the joints do not move (angular speed constant), so the clocks "
                              "cannot be synchronised from motion: give the offset (--offset SECONDS)")
-    imu_x = sync_channels(imu_t, imu_r, None, imu_joints, rotation_joints=joints)
-    kin_x = sync_channels(kin_t, kin_r, valid, fit_joints, rotation_joints=joints)
+    imu_sig = _Signal.of(imu_t, sync_channels(imu_t, imu_r, None, imu_joints, rotation_joints=joints))
+    kin_sig = _Signal.of(kin_t, sync_channels(kin_t, kin_r, valid, fit_joints, rotation_joints=joints))
 
     # the widest lag range possible, then the requested one within it
     min_overlap = max(MIN_OVERLAP_S, OVERLAP_FRACTION * min(imu_t[-1] - imu_t[0], kin_t[-1] - kin_t[0]))
@@ -545,27 +560,16 @@ def estimate_time_sync(imu_time, imu_local_rotations, fit_time, fit_local_rotati
     if hi < lo:
         raise no_overlap
     span = max(imu_t[-1] - imu_t[0], kin_t[-1] - kin_t[0])
-    default = DEFAULT_GRID_HZ if span < COARSE_MIN_S else LONG_GRID_HZ
+    default = DEFAULT_GRID_HZ if span < LONG_TAKE_S else LONG_GRID_HZ
     rate = float(grid_hz) if grid_hz is not None else min(default, MAX_GRID_SAMPLES / span)
     if not np.isfinite(rate) or rate <= 0:
         raise UsageError(f"grid_hz must be positive, not {grid_hz}")
     step = 1.0 / rate
     min_count = int(np.ceil(min_overlap / step))
 
-    # a long take is searched coarse to fine: the whole lag range on a COARSE_GRID_HZ grid (the
-    # low-passed signals hold nothing above a few Hz), then the fine grid around the coarse peak; its
-    # runner-up peaks and their margin stay the coarse search's, which saw the whole range
-    coarse = step
-    if span >= COARSE_MIN_S and step < 1.0 / COARSE_GRID_HZ:
-        coarse = 1.0 / COARSE_GRID_HZ
-    peak = _search(imu_t, imu_x, kin_t, kin_x, lo, hi, coarse, int(np.ceil(min_overlap / coarse)))
+    peak = _search(imu_sig, kin_sig, lo, hi, step, min_count)
     if peak is None:
         raise no_overlap
-    if coarse > step:
-        fine = _search(imu_t, imu_x, kin_t, kin_x, max(lo, peak.offset_s - FINE_SEARCH_S),
-                       min(hi, peak.offset_s + FINE_SEARCH_S), step, min_count)
-        if fine is not None and not fine.on_border:
-            peak = replace(fine, rho2=peak.rho2, candidates=peak.candidates, on_border=peak.on_border)
     offset = peak.offset_s
     o0, o1 = max(imu_t[0], kin_t[0] - offset), min(imu_t[-1], kin_t[-1] - offset)
     reference = 0.5 * (o0 + o1)
@@ -575,8 +579,8 @@ def estimate_time_sync(imu_time, imu_local_rotations, fit_time, fit_local_rotati
         edges = np.linspace(o0, o1, count + 1)
         centres, offsets = [], []
         for w0, w1 in pairwise(edges):
-            p = _search(imu_t, imu_x, kin_t, kin_x, offset - DRIFT_SEARCH_S, offset + DRIFT_SEARCH_S, coarse,
-                        int(np.ceil(OVERLAP_FRACTION * (w1 - w0) / coarse)), span=(w0, w1))
+            p = _search(imu_sig, kin_sig, offset - DRIFT_SEARCH_S, offset + DRIFT_SEARCH_S, step,
+                        int(np.ceil(OVERLAP_FRACTION * (w1 - w0) / step)), span=(w0, w1))
             if p is not None and p.confidence >= MIN_WINDOW_CONFIDENCE:
                 centres.append(0.5 * (w0 + w1))
                 offsets.append(p.offset_s)
@@ -591,8 +595,8 @@ def estimate_time_sync(imu_time, imu_local_rotations, fit_time, fit_local_rotati
                     # refine over the whole overlap with the Kinect times mapped back by the drift
                     provisional = TimeSync(float(off), drift, reference, 0.0, 0.0, "cross-correlation")
                     mapped = provisional.to_imu(kin_t) + off
-                    p = _search(imu_t, imu_x, mapped, kin_x, off - REFINE_SEARCH_S, off + REFINE_SEARCH_S,
-                                coarse, int(np.ceil(min_overlap / coarse)))
+                    p = _search(imu_sig, kin_sig.at_times(mapped), off - REFINE_SEARCH_S, off + REFINE_SEARCH_S,
+                                step, min_count)
                     offset = off if p is None or p.on_border else off + (p.offset_s - off) * (1.0 + drift)
                     rho1 = rho1 if p is None else max(rho1, p.rho1)
     confidence = _confidence(rho1, peak.rho2, peak.on_border, peak.uncertainty_s)
