@@ -171,12 +171,14 @@ def _summary(values: np.ndarray) -> dict:
             "p99": float(np.percentile(v, 99)), "max": float(v.max())}
 
 
-def sync_inputs(imu: Motion, fits, skeleton: Skeleton) -> tuple[tuple, dict]:
+def sync_inputs(imu: Motion, fits, skeleton: Skeleton, *, imu_local: np.ndarray | None = None,
+                fit_local: np.ndarray | None = None) -> tuple[tuple, dict]:
     """The arguments fuse hands fusion.sync.estimate_time_sync for these inputs: (args, kwargs).
-    A function of its own so that benchmarks/sync.py measures the sync exactly as fuse runs it."""
+    A function of its own so that benchmarks/sync.py measures the sync exactly as fuse runs it;
+    imu_local / fit_local: the inputs' local rotation matrices where the caller has them already."""
     fit_valid = np.asarray(fits.valid, bool) & np.all(np.isfinite(fits.poses), axis=1) & np.all(np.isfinite(fits.trans), axis=1)
-    imu_local = _smpl_local(imu.poses)
-    fit_local = _smpl_local(np.nan_to_num(fits.poses))
+    imu_local = _smpl_local(imu.poses) if imu_local is None else imu_local
+    fit_local = _smpl_local(np.nan_to_num(fits.poses)) if fit_local is None else fit_local
     fit_joints = joint_positions(skeleton, fit_local, np.nan_to_num(np.asarray(fits.trans, np.float64)))
     return (imu.time, imu_local, fits.time, fit_local, fit_valid), {"imu_joints": imu.joints, "fit_joints": fit_joints}
 
@@ -217,7 +219,7 @@ def fuse(imu: Motion, fits, options: FuseOptions = FuseOptions(), *, skeleton: S
             raise UsageError(f"--offset must be a number of seconds, not {options.offset_s}")
         sync = user_time_sync(float(options.offset_s), float(np.median(imu.time)))
     else:
-        args, kwargs = sync_inputs(imu, fits, skeleton)
+        args, kwargs = sync_inputs(imu, fits, skeleton, imu_local=imu_local, fit_local=fit_local)
         sync = estimate_time_sync(*args, **kwargs)
         threshold = CONFIDENCE_THRESHOLD if options.min_sync_confidence is None else options.min_sync_confidence
         if sync.confidence < threshold:
