@@ -189,3 +189,39 @@ def save_chair_points(points: np.ndarray, path: str | Path) -> None:
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
     if not o3d.io.write_point_cloud(str(path), cloud):
         raise OSError(f"cannot write {path}")
+
+
+def load_chair_triangles(path) -> tuple[np.ndarray, np.ndarray]:
+    """A chair mesh file (.ply, .obj, ... anything open3d reads as a triangle mesh) as (vertices
+    (V, 3) m, triangles (F, 3) vertex indices), as the file holds them (synth.chair.ChairMesh places
+    and checks them). InputError for a missing or unreadable file, a file without triangles (a
+    point cloud is no mesh: the sensors need a surface), non-finite vertices, or a chair larger than
+    MAX_CHAIR_EXTENT_M (a mesh in millimetres or centimetres)."""
+    import open3d as o3d
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such chair mesh file")
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        mesh = o3d.io.read_triangle_mesh(str(path))
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    triangles = np.asarray(mesh.triangles, dtype=np.int64)
+    if vertices.size == 0 or triangles.size == 0:
+        raise InputError(f"{path}: not a triangle mesh (no vertices or no triangles): the chair needs a surface")
+    if not np.all(np.isfinite(vertices)):
+        raise InputError(f"{path}: vertex {int(np.argmin(np.isfinite(vertices).all(axis=1)))} is not finite")
+    extent = float(np.max(vertices.max(axis=0) - vertices.min(axis=0)))
+    if extent > MAX_CHAIR_EXTENT_M:
+        raise InputError(f"{path}: the chair is {extent:.1f} units across: chair meshes are in metres "
+                         "(is this one in millimetres or centimetres?)")
+    return vertices, triangles
+
+
+def save_chair_triangles(vertices: np.ndarray, triangles: np.ndarray, path) -> None:
+    """Write a triangle mesh (metres) as .ply or .obj (by the extension) that load_chair_triangles reads."""
+    import open3d as o3d
+
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, dtype=np.float64)),
+                                     o3d.utility.Vector3iVector(np.asarray(triangles, dtype=np.int32)))
+    if not o3d.io.write_triangle_mesh(str(path), mesh):
+        raise OSError(f"cannot write {path}")
