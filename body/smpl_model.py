@@ -158,3 +158,73 @@ def _end_sites(joints: np.ndarray, vertices: np.ndarray) -> dict[str, tuple[int,
         sites[f"{side}_toe"] = (ankle, side_sole[np.argmax(side_sole[:, 2])] - joints[ankle])
     return sites
 
+
+
+# ---- the posed mesh (linear blend skinning) --------------------------------------------------------
+SMPLX_EXTRA_JOINTS = 3  # SMPL-X puts jaw and both eyes (22, 23, 24) before the hands
+SKINNING_BLOCK_FRAMES = 16  # 16 frames of SMPL's 6,890 vertices blend in ~8 MB
+
+
+def _model_pose(poses: np.ndarray, joint_count: int, path: str | Path) -> np.ndarray:
+    """A Motion's poses (T, 72) SMPL or (T, 156) SMPL+H as the model's own (T, joint_count, 3)."""
+    from body.motion import SMPL_POSE_DIM, smpl_to_smplh, smplh_to_smpl
+
+    p = np.asarray(poses, dtype=np.float64)
+    t = p.shape[0]
+    if joint_count == 24:
+        return (p if p.shape[1] == SMPL_POSE_DIM else smplh_to_smpl(p)).reshape(t, 24, 3)
+    hands = (smpl_to_smplh(p) if p.shape[1] == SMPL_POSE_DIM else p).reshape(t, 52, 3)
+    if joint_count == 52:
+        return hands
+    if joint_count == 55:  # body 22, jaw and eyes at rest, then the 30 finger joints
+        return np.concatenate([hands[:, :BODY_JOINTS], np.zeros((t, SMPLX_EXTRA_JOINTS, 3)), hands[:, BODY_JOINTS:]], 1)
+    raise InputError(f"{path}: {joint_count} joints; SMPL has 24, SMPL-H 52, SMPL-X 55")
+
+
+def posed_vertices(path: str | Path, poses: np.ndarray, trans: np.ndarray, betas: np.ndarray | None = None,
+                   *, model: dict | None = None) -> np.ndarray:
+    """The model's mesh vertices (T, V, 3) m in the Motion's world for poses (T, 72 | 156) and trans
+    (T, 3): SMPL's linear blend skinning (shape blend shapes for ``betas``, pose blend shapes where the
+    file has ``posedirs``, skinning ``weights``), with the Motion's convention that the root joint
+    sits at trans + J0 (the same as body.skeleton.forward_kinematics on skeleton_from_smpl)."""
+    from core.rotations import quat_from_axis_angle, quat_to_matrix
+
+    model = load_model_arrays(path) if model is None else model
+    if "weights" not in model:
+        raise InputError(f"{path}: the model file has no skinning weights ('weights'): no posed mesh")
+    joints, shaped = rest_joints_and_vertices(model, np.zeros(0) if betas is None else betas, path)
+    count = joints.shape[0]
+    weights = _dense(model["weights"])
+    if weights.shape != (shaped.shape[0], count):
+        raise InputError(f"{path}: weights have shape {weights.shape}, expected ({shaped.shape[0]}, {count})")
+    parents = np.asarray(model["kintree_table"])[0].astype(np.int64)
+    parents[0] = -1
+    local = quat_to_matrix(quat_from_axis_angle(_model_pose(poses, count, path)))  # (T, J, 3, 3)
+    trans = np.asarray(trans, dtype=np.float64)
+    t = local.shape[0]
+    if trans.shape != (t, 3):
+        raise UsageError(f"trans must be ({t}, 3) for {t} poses, not {trans.shape}")
+    v = np.broadcast_to(shaped, (t,) + shaped.shape).copy()
+    posedirs = model.get("posedirs")
+    if posedirs is not None:
+        pd = np.asarray(posedirs, dtype=np.float64)
+        if pd.shape == (shaped.shape[0], 3, 9 * (count - 1)):
+            feature = (local[:, 1:] - np.eye(3)).reshape(t, -1)  # SMPL's pose feature: (R - I) of joints 1..
+            v += np.einsum("vck,tk->tvc", pd, feature)
+    # global transforms G_j = G_parent [R_j | J_j - J_parent]; skinning A_j = G_j [I | -J_j]
+    rot = np.empty_like(local)
+    pos = np.empty((t, count, 3))
+    for j in range(count):
+        p = parents[j]
+        if p < 0:
+            rot[:, j], pos[:, j] = local[:, j], joints[j] + trans
+        else:
+            rot[:, j] = rot[:, p] @ local[:, j]
+            pos[:, j] = pos[:, p] + np.einsum("tik,k->ti", rot[:, p], joints[j] - joints[p])
+    offset = pos - np.einsum("tjik,jk->tji", rot, joints)  # A_j's translation
+    out = np.empty_like(v)
+    for a in range(0, t, SKINNING_BLOCK_FRAMES):  # (frames, V, 3, 3) blends: a few frames at a time
+        b = min(a + SKINNING_BLOCK_FRAMES, t)
+        blend_r = np.einsum("vj,tjik->tvik", weights, rot[a:b])
+        out[a:b] = np.einsum("tvik,tvk->tvi", blend_r, v[a:b]) + np.einsum("vj,tji->tvi", weights, offset[a:b])
+    return out

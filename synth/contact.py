@@ -144,3 +144,33 @@ def capsule_penetration(chair: ChairMesh, joints_scene: np.ndarray, skeleton: Sk
     deepest = np.where(depth.max(axis=1) > 0, np.argmax(depth, axis=1), -1)
     frame_depth = depth.max(axis=1)
     return Penetration(frame_depth, frame_depth > tolerance_m, deepest, depth)
+
+
+def mesh_penetration(chair: ChairMesh, vertices_scene: np.ndarray, *,
+                     tolerance_m: float = PENETRATION_TOLERANCE_M) -> Penetration:
+    """How deep a body mesh (T, V, 3) scene-frame vertices (body.smpl_model.posed_vertices with the
+    user's SMPL model) sinks into ``chair``: per frame the deepest vertex's depth, -signed distance
+    where negative (inside the closed chair mesh). ``deepest`` and ``per_capsule_m`` then hold the
+    deepest vertex and its depth (one column): a mesh has no capsules."""
+    v = np.asarray(vertices_scene, dtype=np.float64)
+    if v.ndim != 3 or v.shape[2] != 3:
+        raise UsageError(f"body vertices must be (T, V, 3), not {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise InputError("body vertices are not all finite")
+    t, n, _ = v.shape
+    depth = np.clip(-chair.signed_distance(chair.to_chair(v.reshape(-1, 3))).reshape(t, n), 0.0, None)
+    frame_depth = depth.max(axis=1)
+    deepest = np.where(frame_depth > 0, np.argmax(depth, axis=1), -1)
+    return Penetration(frame_depth, frame_depth > tolerance_m, deepest, frame_depth[:, None])
+
+
+def body_penetration(chair: ChairMesh, motion, *, skeleton: Skeleton | None = None, smpl_model=None,
+                     tolerance_m: float = PENETRATION_TOLERANCE_M) -> Penetration:
+    """A Motion's penetration into ``chair``: its SMPL mesh where the user gives the model file
+    (``smpl_model``, a path; the Motion's betas shape it), else the capsule body on its joints."""
+    if smpl_model is not None:
+        from body.smpl_model import posed_vertices
+
+        vertices = posed_vertices(smpl_model, motion.poses, motion.trans, motion.betas)
+        return mesh_penetration(chair, vertices, tolerance_m=tolerance_m)
+    return capsule_penetration(chair, motion.joints, skeleton, tolerance_m=tolerance_m)

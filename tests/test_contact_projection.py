@@ -86,3 +86,17 @@ def test_penetration_follows_the_chair_placement_and_the_body_size():
     np.testing.assert_allclose(tall / small, 2.0 / 1.5, rtol=0.02)
     with pytest.raises(UsageError, match=r"\(T, 24, 3\)"):
         capsule_penetration(chair, motion.joints[:, :10])
+
+
+def test_mesh_penetration_is_the_depth_of_the_deepest_vertex_inside_the_chair():
+    from synth.contact import mesh_penetration
+
+    chair = seat_chair()
+    vertices = np.array([[[0.0, 0.0, 0.60], [0.1, 0.0, 0.50]],  # above the seat: none
+                         [[0.0, 0.0, 0.43], [0.0, 0.1, 0.44]],  # 2 cm and 1 cm into the 5 cm seat box
+                         [[0.0, 0.0, 0.449], [1.0, 1.0, 1.0]]])  # 1 mm in: below the tolerance
+    out = mesh_penetration(chair, vertices)
+    np.testing.assert_allclose(out.depth_m, [0.0, 0.02, 0.001], atol=1e-6)
+    assert out.in_penetration.tolist() == [False, True, False] and out.deepest.tolist() == [-1, 0, 0]
+    with pytest.raises(UsageError, match=r"\(T, V, 3\)"):
+        mesh_penetration(chair, np.zeros((2, 3)))

@@ -330,3 +330,28 @@ def test_mvnx_from_a_stream_without_palm_points_puts_the_hands_by_winters_propor
     for side in ("left", "right"):
         wrist, elbow, hand = (rest[J[f"{side}_{j}"]] for j in ("wrist", "elbow", "hand"))
         np.testing.assert_allclose(hand - wrist, (wrist - elbow) * WINTER["hand"] / WINTER["forearm"] * 0.5, atol=1e-12)
+
+
+def test_posed_vertices_of_a_model_whose_vertices_are_its_joints_land_on_fk(tmp_path):
+    """Linear blend skinning checked against FK, a separate code path: a model whose vertex 2j sits on
+    joint j and is skinned to it alone must move exactly as FK moves the joints."""
+    from body.smpl_model import posed_vertices
+
+    model = _synthetic_model(vertices=48)
+    weights = np.zeros((48, 24))
+    weights[2 * np.arange(24), np.arange(24)] = 1.0
+    weights[2 * np.arange(24) + 1, np.arange(24)] = 1.0
+    model["weights"] = weights
+    path = tmp_path / "SMPL.npz"
+    np.savez(path, **{k: (v.toarray() if hasattr(v, "toarray") else v) for k, v in model.items()})
+    betas = np.linspace(-1, 1, 10)
+    rng = np.random.default_rng(3)
+    poses, trans = rng.normal(0, 0.4, (5, 72)), rng.normal(0, 1, (5, 3))
+    vertices = posed_vertices(path, poses, trans, betas)
+    fk = forward_kinematics(skeleton_from_smpl(path, betas), poses, trans).positions
+    np.testing.assert_allclose(vertices[:, ::2][:, :24], fk, atol=1e-9)
+    model["posedirs"] = rng.normal(0, 0.01, model["posedirs"].shape)  # pose blend shapes move the vertices
+    np.savez(path, **{k: (v.toarray() if hasattr(v, "toarray") else v) for k, v in model.items()})
+    assert np.abs(posed_vertices(path, poses, trans, betas) - vertices).max() > 1e-3
+    with pytest.raises(UsageError, match="trans"):
+        posed_vertices(path, poses, trans[:3], betas)
