@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from core.errors import InputError, UsageError
-from fusion.align import RigidTransform
+from fusion.align import RigidTransform, yaw_matrix
 
 MAX_CHAIR_EXTENT_M = 5.0  # as ingest.chairs: a chair larger than this is a mesh in mm or cm
 
@@ -125,3 +125,121 @@ def merge_meshes(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray
         triangles.append(np.asarray(f, dtype=np.int64) + offset)
         offset += len(v)
     return np.concatenate(vertices), np.concatenate(triangles)
+
+
+# ---- a chair frame for a mesh that comes without one ------------------------------------------------
+SEAT_SEARCH_RANGE_M = (0.30, 0.70)  # where a seat top can be, above the mesh's lowest point
+UPWARD_NORMAL_MIN_Z = 0.9  # a triangle faces up when its unit normal's z is at least this (within ~26 deg)
+SEAT_BAND_M = 0.03  # upward area within this of a height counts towards a seat at that height
+SEAT_FLAT_M = 0.015  # the seat's triangles lie within this of the band's median height
+SEAT_HEIGHT_STEP_M = 0.005  # the heights tried for the seat
+MIN_SEAT_AREA_M2 = 0.04  # less upward area than this (20 x 20 cm) is no seat
+BACKREST_MIN_RISE_M = 0.10  # a backrest reaches at least this far above the seat top
+BACKREST_BAND_M = 0.08  # the backrest is found in this top band of the mesh
+BACKREST_MIN_OFFSET_M = 0.05  # ... whose centre lies at least this far from the seat centre
+SQUARE_SEAT_RATIO = 1.2  # a seat whose long/short extent ratio (second moments) is below this is round or square
+
+
+def estimate_chair_frame(vertices: np.ndarray, triangles: np.ndarray) -> tuple[RigidTransform, dict]:
+    """The chair frame of a mesh that does not come in it, from its geometry alone.
+
+    Why: scanned or downloaded chairs arrive in their own coordinates; the sensors, the contacts and
+    the models want the chair frame (origin on the floor under the seat centre, x forward, y left,
+    z up). The mesh must be in metres with z up and the floor at its lowest point; only a yaw and a
+    shift are estimated (z stays up). Returns (mesh -> chair frame transform, info).
+
+    The rule:
+    1. Seat: among the triangles that face up (unit normal z >= UPWARD_NORMAL_MIN_Z), the height
+       between 0.30 and 0.70 m above the lowest point whose band of +-SEAT_BAND_M holds the largest
+       area (heights tried every 5 mm, triangles by their centroid's height). The seat's triangles are
+       the upward ones within SEAT_FLAT_M of that band's area-weighted median height (so the tops of
+       legs under a thin seat, in the band but little area, stay out); the seat height is their
+       area-weighted mean height, and the origin is their area-weighted centre projected down to the
+       lowest point. Less than MIN_SEAT_AREA_M2 of upward area in any band: InputError.
+    2. Facing, from the backrest: a seated person faces away from the back. If the mesh rises at least
+       BACKREST_MIN_RISE_M above the seat, the backrest is the geometry in the mesh's top BACKREST_BAND_M
+       (the back is a chair's tallest part, above the armrests); when its area-weighted centre lies at
+       least BACKREST_MIN_OFFSET_M from the seat centre horizontally, x forward points from that centre
+       through the seat centre. info["facing"] = "from backrest".
+    3. Otherwise (a stool, a bench, a backless seat with symmetric armrests) the facing is ambiguous:
+       if the seat is elongated (ratio of its principal extents >= SQUARE_SEAT_RATIO), x forward is
+       across its longer side, as one sits on a bench, with the sign that points towards the mesh's own
+       +x (+y on a tie); a round or square seat keeps the mesh's own x axis. info["facing"] says which.
+
+    info: "seat_height_m" (seat top above the lowest point), "facing" ("from backrest" or
+    "ambiguous: ..."), "yaw_deg" (the forward direction's angle in the mesh's xy plane), "origin_m"
+    (the chair frame's origin in mesh coordinates), "seat_area_m2".
+    """
+    mesh = ChairMesh(vertices, triangles, name="mesh for the chair frame")
+    v, f = mesh.vertices, mesh.triangles
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    cross = np.cross(b - a, c - a)
+    double_area = np.linalg.norm(cross, axis=1)
+    area = 0.5 * double_area
+    centroid = (a + b + c) / 3.0
+    floor = float(v[:, 2].min())
+    height = centroid[:, 2] - floor
+    normal_z = np.divide(cross[:, 2], double_area, out=np.zeros_like(area), where=double_area > 0)
+    upward = normal_z >= UPWARD_NORMAL_MIN_Z
+
+    lo, hi = SEAT_SEARCH_RANGE_M
+    candidates = np.arange(lo, hi + 0.5 * SEAT_HEIGHT_STEP_M, SEAT_HEIGHT_STEP_M)
+    up_h, up_a = height[upward], area[upward]
+    band_area = np.array([up_a[np.abs(up_h - h) <= SEAT_BAND_M].sum() for h in candidates])
+    best = int(np.argmax(band_area)) if band_area.size else 0
+    if band_area.size == 0 or band_area[best] < MIN_SEAT_AREA_M2:
+        found = float(band_area.max()) if band_area.size else 0.0
+        raise InputError(f"the mesh has no seat: the most upward-facing area at any height between {lo:.2f} and "
+                         f"{hi:.2f} m above its lowest point is {found:.3f} m^2, and a seat needs "
+                         f"{MIN_SEAT_AREA_M2} m^2")
+    in_band = upward & (np.abs(height - candidates[best]) <= SEAT_BAND_M)
+    order = np.argsort(height[in_band])
+    cumulative = np.cumsum(area[in_band][order])
+    median = height[in_band][order][np.searchsorted(cumulative, 0.5 * cumulative[-1])]
+    seat = upward & (np.abs(height - median) <= SEAT_FLAT_M)
+    w = area[seat] / area[seat].sum()
+    seat_height = float(w @ height[seat])
+    centre_xy = w @ centroid[seat, :2]
+
+    facing, forward = None, None
+    top = float(v[:, 2].max()) - floor
+    if top >= seat_height + BACKREST_MIN_RISE_M:
+        band = (height >= top - BACKREST_BAND_M) & (area > 0)
+        back_xy = (area[band] / area[band].sum()) @ centroid[band, :2]
+        away = centre_xy - back_xy
+        if np.linalg.norm(away) >= BACKREST_MIN_OFFSET_M:
+            forward, facing = away / np.linalg.norm(away), "from backrest"
+    if forward is None:
+        # the seat's second moments about its centre: triangle centroids, area weighted (coarse, but
+        # only the long axis is needed)
+        d = centroid[seat, :2] - centre_xy
+        cov = (w[:, None] * d).T @ d + np.einsum("f,fij->ij", w, _triangle_spread(a[seat], b[seat], c[seat]))
+        evals, evecs = np.linalg.eigh(cov)  # ascending: evecs[:, 0] is across the longer side
+        if evals[1] >= SQUARE_SEAT_RATIO ** 2 * max(evals[0], 1e-12):
+            forward = evecs[:, 0]
+            if forward[0] < -1e-9 or (abs(forward[0]) <= 1e-9 and forward[1] < 0):
+                forward = -forward
+            facing = ("ambiguous: no backrest; x forward across the seat's longer side (as on a bench), "
+                      "pointing towards the mesh's own +x")
+        else:
+            forward = np.array([1.0, 0.0])
+            facing = "ambiguous: no backrest and a round or square seat; kept the mesh's own x axis"
+
+    yaw = float(np.arctan2(forward[1], forward[0]))
+    origin = np.array([centre_xy[0], centre_xy[1], floor])
+    rotation = yaw_matrix(-yaw)
+    transform = RigidTransform(rotation, -rotation @ origin)
+    info = {"seat_height_m": seat_height, "facing": facing, "yaw_deg": float(np.degrees(yaw)),
+            "origin_m": origin.tolist(), "seat_area_m2": float(area[seat].sum())}
+    return transform, info
+
+
+def _triangle_spread(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(F, 2, 2) each triangle's own xy second moment about its centroid (per unit area): a large
+    triangle spreads its area, so a seat of two triangles still has the seat's shape."""
+    g = (a + b + c)[:, :2] / 3.0
+    out = np.zeros((len(a), 2, 2))
+    for p in (a, b, c):
+        e = p[:, :2] - g
+        out += np.einsum("fi,fj->fij", e, e)
+    return out / 12.0
