@@ -17,6 +17,16 @@ from core.errors import InputError, UsageError
 from fusion.align import RigidTransform, yaw_matrix
 
 MAX_CHAIR_EXTENT_M = 5.0  # as ingest.chairs: a chair larger than this is a mesh in mm or cm
+INSIDE_RAYS = 5  # parity votes per point (unanimous: decided; split: the winding number decides)
+# Fixed, well spread, not axis-aligned directions (a Fibonacci sphere turned by 0.3 rad): a ray along
+# an axis would graze the faces and edges of a box-built chair. Fixed: the same input, the same values.
+_k = np.arange(INSIDE_RAYS)
+_z = 1.0 - 2.0 * (_k + 0.5) / INSIDE_RAYS
+_a = np.pi * (3.0 - np.sqrt(5.0)) * _k + 0.3
+INSIDE_DIRECTIONS = np.stack([np.sqrt(1 - _z**2) * np.cos(_a), np.sqrt(1 - _z**2) * np.sin(_a), _z], axis=1)
+del _k, _z, _a
+WINDING_TERMS = 1 << 20  # (point, triangle) terms per winding-number batch: about 100 MB of temporaries
+WELD_DECIMALS = 6  # vertices closer than a micrometre are one vertex when checking the mesh is closed
 
 
 @dataclass(frozen=True)
@@ -79,11 +89,38 @@ class ChairMesh:
         shape, q = self._query(points)
         return self._raycasting().compute_distance(q).numpy().astype(np.float64).reshape(shape)
 
+    def inside(self, points: np.ndarray) -> np.ndarray:
+        """(..., 3) chair-frame points -> (...) bool, inside the (closed) mesh. Only points in the
+        bounding box can be; each casts INSIDE_RAYS rays and an odd hit count is a vote for inside.
+        Unanimous votes decide; split votes are settled by the winding number (inside where |w| > 1/2):
+        a ray through two touching parts' coincident faces counts only one of them (open3d's own
+        signed distance misplaces points there), so in the box of a seat-backrest-legs chair about 3%
+        of the points split, and a majority would misplace 13 in 200,000."""
+        import open3d as o3d
+
+        p = np.asarray(points, dtype=np.float64)
+        shape = p.shape[:-1]
+        p = p.reshape(-1, 3)
+        out = np.zeros(len(p), bool)
+        low, high = self.bounds
+        boxed = np.flatnonzero(np.all((p >= low) & (p <= high), axis=1))  # outside the box: outside
+        if len(boxed):
+            origins = np.repeat(p[boxed][None], INSIDE_RAYS, axis=0)  # (K, N, 3)
+            directions = np.broadcast_to(INSIDE_DIRECTIONS[:, None, :], origins.shape)
+            rays = np.concatenate([origins, directions], axis=2).reshape(-1, 6).astype(np.float32)
+            hits = self._raycasting().count_intersections(o3d.core.Tensor(rays)).numpy()
+            votes = (hits.reshape(INSIDE_RAYS, -1) % 2).sum(axis=0)
+            inside = votes == INSIDE_RAYS
+            split = np.flatnonzero((votes > 0) & (votes < INSIDE_RAYS))
+            if len(split):
+                inside[split] = np.abs(winding_number(self, p[boxed[split]])) > 0.5
+            out[boxed] = inside
+        return out.reshape(shape)
+
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
-        """(..., 3) -> (...) m, negative inside the mesh (meaningful for a closed mesh: open3d decides
-        inside by counting ray crossings)."""
-        shape, q = self._query(points)
-        return self._raycasting().compute_signed_distance(q).numpy().astype(np.float64).reshape(shape)
+        """(..., 3) -> (...) m, negative inside the mesh (``inside``; meaningful for a closed mesh)."""
+        d = self.distance(points)
+        return np.where(self.inside(points), -d, d)
 
     def closest_points(self, points: np.ndarray) -> np.ndarray:
         """(..., 3) -> (..., 3) the nearest surface point of each, chair frame."""
@@ -99,6 +136,39 @@ class ChairMesh:
     def to_scene(self, chair_points: np.ndarray) -> np.ndarray:
         """Chair-frame points (..., 3) into the scene."""
         return self.placement.apply(chair_points)
+
+
+def mesh_is_closed(chair: ChairMesh) -> bool:
+    """Whether every edge of the mesh (vertices welded to a micrometre) is shared by an even number of
+    triangles: then ray parity tells inside from outside. Box-built chairs (closed parts, touching or
+    not) are closed; a scan with holes is not."""
+    _, weld = np.unique(np.round(chair.vertices, WELD_DECIMALS), axis=0, return_inverse=True)
+    f = weld.reshape(-1)[chair.triangles]
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    edges = edges[edges[:, 0] != edges[:, 1]]  # degenerate triangles' collapsed edges
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    return bool(len(counts)) and bool(np.all(counts % 2 == 0))
+
+
+def winding_number(chair: ChairMesh, points: np.ndarray) -> np.ndarray:
+    """(N, 3) chair-frame points -> (N,) generalised winding numbers: the solid angle the mesh's
+    triangles span seen from each point over 4 pi (Van Oosterom and Strackee's formula per triangle).
+    About 1 inside a closed outward-facing part, 0 outside, 2 where two parts overlap, whatever the
+    parts touch: exact where ray parity miscounts rays through coincident faces, but it costs
+    N x F triangle terms, so it only settles the points whose parity votes disagree."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    corners = chair.vertices[chair.triangles]  # (F, 3 corners, 3)
+    out = np.empty(len(points))
+    step = max(1, WINDING_TERMS // len(corners))
+    for s in range(0, len(points), step):
+        a, b, c = (corners[None, :, k] - points[s:s + step, None] for k in range(3))  # (n, F, 3)
+        la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
+        # tan(omega / 2) = a . (b x c) / (|a||b||c| + (a.b)|c| + (b.c)|a| + (c.a)|b|)
+        num = np.einsum("nfi,nfi->nf", a, np.cross(b, c))
+        den = (la * lb * lc + np.einsum("nfi,nfi->nf", a, b) * lc + np.einsum("nfi,nfi->nf", b, c) * la
+               + np.einsum("nfi,nfi->nf", c, a) * lb)
+        out[s:s + step] = np.arctan2(num, den).sum(axis=1) / (2.0 * np.pi)
+    return out
 
 
 def box_mesh(lo, hi) -> tuple[np.ndarray, np.ndarray]:
