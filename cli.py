@@ -39,7 +39,8 @@ EXAMPLES = {
                "  python cli.py convert session.mcap session.npz\n"
                "  python cli.py convert session.mcap take.npz --as motion\n"
                "  python cli.py convert session.mcap take.mvnx --device-id suit\n"
-               "  python cli.py convert export.txt imu.csv",
+               "  python cli.py convert export.txt imu.csv\n"
+               "  python cli.py convert clip.asset clip.npz",
     "fuse": "python cli.py fuse --imu take.mvnx --fits kinect_fits/ --out fused.npz --report fused.json\n"
             "  python cli.py fuse --imu session.mcap --fits fits.npz --chair chair.ply --chair-poses chair_poses.npz "
             "--out fused.npz --report fused.json\n"

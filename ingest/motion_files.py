@@ -5,7 +5,9 @@ A Motion is made from an MVNX take (skeleton: its segment points by default), a 
 map: a preset by the file's joint names, or ``joint_map``; unit, standing height and what frame 0
 is as ``read_bvh_motion`` and body.retarget.bvh_reading say), a Motion npz, an AMASS npz or SMPL fits
 (default skeleton: a 1.75 m body; ``smpl:PATH`` uses the model with the file's betas, the subject's
-own), or a session:
+own), a Unity MotionData clip (.asset, ingest.motiondata: the COUCH and SAMP captures; default
+skeleton: the clip's own bone offsets; its first sequence; the style, contact and goal modules beside
+the Motion, ``read_motiondata_motion``; needs the ``unity`` extra, UnityPy), or a session:
 - with a stored calibration (``cli.py calibrate``): its loose trackers
   (ingest.session_motion.motion_from_session_trackers: orientations on a common grid of ``fps`` or the
   slowest tracker's rate, untracked joints filled, the root at a fixed standing height, no contacts);
@@ -39,10 +41,11 @@ from core.errors import InputError, UsageError
 
 MOTION_OUTPUTS = (".npz", ".bvh", ".csv")
 MTMANAGER_SUFFIXES = (".txt", ".csv")
+MOTIONDATA_SUFFIX = ".asset"  # a Unity serialised file: ingest.motiondata
 SESSION_AS = ("samples", "motion")  # what a session becomes in an .npz
 DEFAULT_HEIGHT_M = 1.75
 # input kinds (input_kind) that become a Motion
-MOTION_KINDS = ("mvnx", "bvh", "motion", "amass", "fits")
+MOTION_KINDS = ("mvnx", "bvh", "motion", "amass", "fits", "motiondata")
 
 
 @dataclass(frozen=True)
@@ -97,7 +100,7 @@ def parse_skeleton(spec: str | None, source_suffix: str):
 
 # ---- what the input is --------------------------------------------------------------------------
 def input_kind(source: Path) -> str:
-    """"session", "mvnx", "bvh", "mtmanager", "motion", "amass" or "fits" (module docstring)."""
+    """"session", "mvnx", "bvh", "mtmanager", "motion", "amass", "fits" or "motiondata" (module docstring)."""
     from ingest.amass import is_amass, npz_keys
 
     suffix = source.suffix.lower()
@@ -107,9 +110,12 @@ def input_kind(source: Path) -> str:
         return {".mcap": "session", ".mvnx": "mvnx", ".bvh": "bvh"}[suffix]
     if suffix in MTMANAGER_SUFFIXES:
         return "mtmanager"
+    if suffix == MOTIONDATA_SUFFIX:
+        return "motiondata"
     if suffix != ".npz":
         raise UsageError(f"cannot convert {source.suffix or source.name}: inputs are SESSION.mcap, .mvnx, .bvh, "
-                         ".npz (Motion, AMASS or SMPL fits), a fit sequence folder, or an MT Manager .txt/.csv")
+                         ".npz (Motion, AMASS or SMPL fits), a fit sequence folder, a Unity MotionData .asset, "
+                         "or an MT Manager .txt/.csv")
     keys = set(npz_keys(source))
     if "motion_format" in keys or set(MOTION_KEYS) <= keys:
         return "motion"
@@ -156,10 +162,12 @@ def load_joint_map(spec, bvh=None) -> dict[str, str]:
 
 
 def read_motion(source: Path, skeleton=None, joint_map=None, **bvh_options) -> Motion:
-    """A Motion from an .mvnx, .bvh, Motion .npz, AMASS .npz or SMPL fits (folder or .npz).
+    """A Motion from an .mvnx, .bvh, Motion .npz, AMASS .npz, SMPL fits (folder or .npz) or a Unity
+    MotionData .asset.
 
     ``skeleton``: a Skeleton, a SkeletonSpec (built with the file's betas for AMASS and fits) or None
-    (the source's own: MVNX segment points, the BVH rig, the Motion's; 1.75 m for AMASS and fits).
+    (the source's own: MVNX segment points, the BVH rig, the Motion's, the clip's bone offsets; 1.75 m
+    for AMASS and fits).
     A BVH takes ``joint_map`` and ``bvh_options`` as ``read_bvh_motion``; other inputs refuse them."""
     source = Path(source)
     kind = input_kind(source)
@@ -186,10 +194,12 @@ def read_motion(source: Path, skeleton=None, joint_map=None, **bvh_options) -> M
 
         fits = load_fits(source)
         return fits.to_motion(spec.build(fits.shape_betas) if spec else skeleton)
+    if kind == "motiondata":
+        return read_motiondata_motion(source, skeleton)[0]
     if kind == "motion":
         if skeleton is not None:
-            raise UsageError("--skeleton applies where a Motion is made (from .mvnx, .bvh, AMASS, fits or a "
-                             "session) or written to .bvh")
+            raise UsageError("--skeleton applies where a Motion is made (from .mvnx, .bvh, AMASS, fits, a MotionData "
+                             ".asset or a session) or written to .bvh")
         return load_motion(source)
     raise UsageError(f"{source}: a {kind} input does not make a Motion")
 
@@ -223,6 +233,21 @@ def read_bvh_motion(source: Path, skeleton=None, joint_map=None, *, unit: str | 
         reading = replace(reading, map_name=str(joint_map))  # the map file's name, not "given"
     motion = motion_from_bvh_reading(bvh, reading, spec.build() if spec else skeleton, where=where)
     return motion, {"frames": motion.frame_count, **reading.summary()}
+
+
+def read_motiondata_motion(source: Path, skeleton=None, *, sequence: int = 0) -> tuple[Motion, dict]:
+    """A Unity MotionData clip as a Motion (ingest.motiondata.read_motiondata), and what the clip
+    says beside it (its summary: clip name, frame rate, the sequence used, the modules, on how many
+    frames each style dominates, contact frames per sensor, the joints' largest distance from the
+    clip's bone positions in mm). skeleton: a Skeleton, a SkeletonSpec ("height" or "smpl": the
+    clip's rotations put on that body) or None (the clip's own bone offsets)."""
+    from ingest.motiondata import read_motiondata
+
+    spec = skeleton if isinstance(skeleton, SkeletonSpec) else None
+    if spec is not None and spec.kind == "mvnx":
+        raise UsageError("--skeleton mvnx needs an .mvnx input (the MVNX subject's segment points)")
+    clip = read_motiondata(source, sequence=sequence, skeleton=spec.build() if spec else skeleton)
+    return clip.motion, {"frames": clip.motion.frame_count, **clip.summary()}
 
 
 def motion_from_session(source: Path, *, skeleton: SkeletonSpec | None = None, fps: float | None = None,
@@ -292,4 +317,4 @@ def write_motion(motion: Motion, target: Path, *, rig: str | None, skeleton, eul
 
 
 __all__ = ["SkeletonSpec", "input_kind", "load_joint_map", "motion_from_session", "read_bvh_motion", "read_motion",
-           "skeleton_spec", "write_motion"]
+           "read_motiondata_motion", "skeleton_spec", "write_motion"]

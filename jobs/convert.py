@@ -7,7 +7,7 @@
 | SESSION.mcap               | .bvh, .csv            | a Motion of the session (ingest.motion_files)            |
 | .mvnx                      | .bvh (--rig mvn, default) | MVN's own BVH export (ingest.mvnx_motion.mvnx_to_bvh)                |
 | MT Manager .txt / .csv     | .csv                  | the sensor's samples: time, quaternion, acc, gyr, mag (ingest.mtmanager) |
-| .mvnx, .bvh, Motion .npz, AMASS .npz, SMPL fits (folder or .npz) | .npz, .bvh (--rig smpl, mvn or FILE.bvh), .csv | through a Motion on the SMPL skeleton |
+| .mvnx, .bvh, Motion .npz, AMASS .npz, SMPL fits (folder or .npz), Unity MotionData .asset | .npz, .bvh (--rig smpl, mvn or FILE.bvh), .csv | through a Motion on the SMPL skeleton |
 
 The inputs, Motions and writers are ingest.motion_files' (what each kind becomes, --skeleton,
 joint maps); this job picks the path by the input's kind and OUT's extension, refuses options that do
@@ -21,6 +21,12 @@ CMU release's added T-pose is). ``--unit`` is one option for both ends because a
 usually a BVH: it names the input's unit when the input is a .bvh, else the written .bvh's (as it
 always did); IN:OUT names both for .bvh -> .bvh. Every writer writes a temporary file and
 renames it, so a failed conversion leaves no half-written OUT.
+
+A Unity MotionData clip (.asset, ingest.motiondata) becomes a Motion on its own skeleton (or
+--skeleton's) from its first sequence; its style labels and the contact module's other sensors have
+no place in a Motion file, so the summary says what the clip holds (the clip's name, the sequence,
+the modules, frames per dominant style, contact frames per sensor, the joints' distance from the
+clip's bones).
 """
 from __future__ import annotations
 
@@ -37,6 +43,7 @@ from ingest.motion_files import (
     motion_from_session,
     read_bvh_motion,
     read_motion,
+    read_motiondata_motion,
     skeleton_spec,
     write_motion,
 )
@@ -128,7 +135,8 @@ def convert_file(source: Path, target: Path, *, rig: str | None = None, skeleton
     if out not in MOTION_OUTPUTS:
         raise UsageError(f"cannot convert {source.suffix or source.name} to {target.suffix or target.name}: "
                          "supported are SESSION.mcap -> .npz, .mvnx, .bvh or .csv; .mvnx, .bvh, Motion, AMASS "
-                         "or fits .npz, or a fit folder -> Motion .npz, .bvh or .csv; MT Manager .txt -> .csv")
+                         "or fits .npz, a fit folder or a MotionData .asset -> Motion .npz, .bvh or .csv; "
+                         "MT Manager .txt -> .csv")
     spec = skeleton_spec(skeleton)
     bvh_out = out == ".bvh"
     if spec is not None and kind == "motion" and not bvh_out:
@@ -140,6 +148,8 @@ def convert_file(source: Path, target: Path, *, rig: str | None = None, skeleton
     if kind == "bvh":
         motion, summary = read_bvh_motion(source, spec, joint_map, unit=in_unit, height_m=height,
                                           first_frame=first_frame)
+    elif kind == "motiondata":
+        motion, summary = read_motiondata_motion(source, spec)
     else:
         motion = read_motion(source, spec if kind != "motion" else None)
     if fps is not None:
