@@ -46,6 +46,9 @@ EXAMPLES = {
             "--out fused.npz --report fused.json\n"
             "  python cli.py fuse --imu take.npz --fits fits.npz --out online.npz --report online.json --online --lag 0.1\n"
             "  python cli.py fuse --imu take.npz --fits fits.npz --out fused.npz --report fused.json --offset 1.37",
+    "dataset": "python cli.py dataset build --from motions:data/couch-layout --out out/features\n"
+               "  python cli.py dataset build --from cmu --out out/cmu-features --split-seed 3\n"
+               "  python cli.py dataset inspect out/features",
     "demo": "python cli.py demo\n  python cli.py demo --out /tmp/demo.mcap",
 }
 
@@ -165,6 +168,28 @@ def build_parser() -> argparse.ArgumentParser:
                                              "for a session: a folder that gets one link per serial device, named after it")
     p.add_argument("--speed", type=float, default=1.0, help="time scale: 2 = twice as fast, 0 = as fast as possible (default 1)")
 
+    p = job("dataset", "The COUCH training data: build the networks' features from laid-out sequences or the CMU clips, "
+                       "or inspect a dataset folder or a built one.")
+    steps = p.add_subparsers(dest="dataset_command", metavar="STEP", required=True)
+    q = steps.add_parser("build", formatter_class=_formatter,
+                         help="per sequence the PoseNet and ControlNet inputs, train-split statistics and a manifest",
+                         description="Compute every sequence's PoseNet input blocks, ControlNet input and labels "
+                                     "(OUT/<name>.npz), the train split's mean and std (OUT/stats.npz) and "
+                                     "OUT/manifest.json.")
+    q.add_argument("--from", dest="from_", required=True, metavar="motions:DIR|cmu",
+                   help="a dataset folder (per sequence motion.npz, chair.ply, meta.json; split.json), or cmu: "
+                        "../shared/data/real/cmu's 14_27 and 07_01 with a generated stool")
+    q.add_argument("--out", required=True, type=Path, metavar="OUT", help="the folder the features go to")
+    q.add_argument("--split-seed", type=int, metavar="S",
+                   help="draw a new train/test split with this seed instead of DIR's split.json (cmu: default 0)")
+    q.add_argument("--phases", choices=("starke", "ramp"), default="starke",
+                   help="the hands' local phases: starke (the paper's 2-D phase, default) or ramp (the published code's)")
+    q = steps.add_parser("inspect", formatter_class=_formatter, help="counts, minutes, feature sizes and a PNG",
+                         description="Summarise a dataset folder or a built OUT as JSON and draw a few sequences "
+                                     "with their chairs from above and from the side.")
+    q.add_argument("dir", type=Path, metavar="DIR", help="a built OUT (manifest.json) or a dataset folder")
+    q.add_argument("--png", type=Path, metavar="FILE.png", help="where the plot goes (default DIR/inspect.png)")
+
     p = job("demo", "Replay every shipped device stream through its real transport, record them at once into a session, "
                     "inspect it; then fuse a simulated human-chair capture (out/demo-fusion) and score it against its truth.")
     p.add_argument("--out", type=Path, default=ROOT / "out" / "demo-session.mcap", help="where the session goes (default out/demo-session.mcap)")
@@ -174,7 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 # job name -> its module in jobs/ (imported when run, so that `--help` and light jobs load little)
 JOBS = {name: f"jobs.{name}" for name in ("devices", "decode", "record", "inspect", "calibrate", "convert",
-                                          "fuse", "replay", "demo")}
+                                          "fuse", "replay", "dataset", "demo")}
 
 
 def run_job(args: argparse.Namespace) -> int:
