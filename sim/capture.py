@@ -425,14 +425,19 @@ class _Script:
         self.pose = target
 
     # -- the chair
-    def sit_down(self) -> None:
+    def sit_down(self, x_seat: float | None = None, hands: dict[str, float] | None = None) -> None:
+        """Sit down over a random duration; the pelvis ends at ``x_seat`` (chair frame; None: drawn
+        within 2-8 cm behind the seat centre, the box chair's place) and the arms at ``hands``
+        (an ARMS_* pose; None: drawn, on the thighs 70 % of the time, else hanging)."""
         d = self.u(1.8, 2.6)
         t0, t1 = self.t, self.t + d
-        x_seat = self.u(-0.08, -0.02)
+        if x_seat is None:
+            x_seat = self.u(-0.08, -0.02)
         z_sit = self.chair.seat_height_m + SIT_HIP_ABOVE_SEAT_M + self.b.hip_drop
         self.ch.move(t0, t1, px=x_seat, pz=z_sit, pitch=-self.u(2, 6) * DEG, lean=self.u(0, 4) * DEG,
                      detour={"pitch": self.u(26, 36) * DEG, "lean": self.u(8, 16) * DEG})
-        hands = ARMS_THIGHS if self.rng.random() < 0.7 else ARMS_DOWN
+        if hands is None:
+            hands = ARMS_THIGHS if self.rng.random() < 0.7 else ARMS_DOWN
         for s in SIDES:
             self.arms(t0 + 0.3 * d, t1, s, hands)
         self.t = t1
@@ -545,6 +550,26 @@ def sitting_motion(duration_s: float = 60.0, fps: float = 60.0, *, seed: int = 0
     c["lean"] = c["lean"] + _sway(t, rng, 1.0, (3.0, 6.0))
     c["look"] = c["look"] + _sway(t, rng, 2.0, (4.0, 9.0))
 
+    local, pelvis, contacts = pose_body(c, script.feet, t, sk, body)
+
+    # into the scene: the chair's placement
+    r_c, t_c = chair.rotation, chair.translation
+    local[:, 0] = r_c @ local[:, 0]
+    pelvis = pelvis @ r_c.T + t_c
+    poses = _matrices_to_poses(local)
+    trans = pelvis - sk.offsets[0]
+    joints = forward_kinematics(sk, poses, trans).positions
+    return Motion(poses=poses, trans=trans, joints=np.array(joints), time=t, mocap_framerate=float(fps),
+                  foot_contacts=contacts, source=f"{SOURCE_SITTING} seed={seed}", contact_source="simulation truth")
+
+
+def pose_body(c: dict[str, np.ndarray], feet: dict[str, _FootTrack], t: np.ndarray, sk: Skeleton,
+              body: _Body) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(local rotations (T, 24, 3, 3), pelvis (T, 3), foot contacts (T, 4)) in the script's frame from
+    the evaluated channels ``c`` (CHANNELS) and the foot tracks: the trunk, head and arms from their
+    channels, the legs by two-bone IK onto the feet. Shared by sitting_motion and sim.interactions,
+    so every procedural motion is posed by the same code."""
+    frames = t.shape[0]
     local = np.broadcast_to(np.eye(3), (frames, JOINT_COUNT, 3, 3)).copy()
     # root: heading, forward lean (about the lateral axis), side tilt; then the SMPL body into the world
     root = _rot(2, c["yaw"]) @ _rot(1, c["pitch"]) @ _rot(0, c["roll"]) @ REST_TO_WORLD
@@ -566,7 +591,7 @@ def sitting_motion(duration_s: float = 60.0, fps: float = 60.0, *, seed: int = 0
     for idx, side in enumerate(SIDES):
         hip_j, knee_j, ankle_j, foot_j = (J[f"{side}_{n}"] for n in ("hip", "knee", "ankle", "foot"))
         hip = pelvis + root @ sk.offsets[hip_j]
-        ankle, foot_rot, heel, toe = _evaluate_foot(script.feet[side], t, body.ankle_height[idx], sk.offsets[foot_j])
+        ankle, foot_rot, heel, toe = _evaluate_foot(feet[side], t, body.ankle_height[idx], sk.offsets[foot_j])
         thigh_m, shin_m = np.linalg.norm(sk.offsets[knee_j]), np.linalg.norm(sk.offsets[ankle_j])
         pole = foot_rot[:, :, 2] * np.array([1.0, 1.0, 0.0])  # the foot's forward (body z) direction, level
         knee = two_bone_ik(hip, ankle, pole, thigh_m, shin_m)
@@ -581,15 +606,7 @@ def sitting_motion(duration_s: float = 60.0, fps: float = 60.0, *, seed: int = 0
         heel_col, toe_col = CONTACT_COLUMNS[side]
         contacts[:, heel_col], contacts[:, toe_col] = heel, toe
 
-    # into the scene: the chair's placement
-    r_c, t_c = chair.rotation, chair.translation
-    local[:, 0] = r_c @ local[:, 0]
-    pelvis = pelvis @ r_c.T + t_c
-    poses = _matrices_to_poses(local)
-    trans = pelvis - sk.offsets[0]
-    joints = forward_kinematics(sk, poses, trans).positions
-    return Motion(poses=poses, trans=trans, joints=np.array(joints), time=t, mocap_framerate=float(fps),
-                  foot_contacts=contacts, source=f"{SOURCE_SITTING} seed={seed}", contact_source="simulation truth")
+    return local, pelvis, contacts
 
 
 def _segment_rotation(bone: np.ndarray, hinge: np.ndarray, rest_offset: np.ndarray) -> np.ndarray:
