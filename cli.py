@@ -46,7 +46,8 @@ EXAMPLES = {
             "--out fused.npz --report fused.json\n"
             "  python cli.py fuse --imu take.npz --fits fits.npz --out online.npz --report online.json --online --lag 0.1\n"
             "  python cli.py fuse --imu take.npz --fits fits.npz --out fused.npz --report fused.json --offset 1.37",
-    "dataset": "python cli.py dataset build --from motions:data/couch-layout --out out/features\n"
+    "dataset": "python cli.py dataset make --out out/couch-layout --sequences 12 --seed 1\n"
+               "  python cli.py dataset build --from motions:out/couch-layout --out out/features\n"
                "  python cli.py dataset build --from cmu --out out/cmu-features --split-seed 3\n"
                "  python cli.py dataset inspect out/features",
     "demo": "python cli.py demo\n  python cli.py demo --out /tmp/demo.mcap",
@@ -171,6 +172,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = job("dataset", "The COUCH training data: build the networks' features from laid-out sequences or the CMU clips, "
                        "or inspect a dataset folder or a built one.")
     steps = p.add_subparsers(dest="dataset_command", metavar="STEP", required=True)
+    q = steps.add_parser("make", formatter_class=_formatter,
+                         help="procedural human-chair interactions written into the dataset layout",
+                         description="Generate N procedural interactions (sim.interactions: the six types of the "
+                                     "supplementary's table 1 in its shares, each at least once from N = 6) on random "
+                                     "parametric chairs, and write them with a train/test split into OUT.")
+    q.add_argument("--out", required=True, type=Path, metavar="DIR", help="the dataset folder to write")
+    q.add_argument("--sequences", required=True, type=int, metavar="N", help="how many sequences")
+    q.add_argument("--seed", type=int, default=0, metavar="S", help="reproduces the sequences and the split (default 0)")
     q = steps.add_parser("build", formatter_class=_formatter,
                          help="per sequence the PoseNet and ControlNet inputs, train-split statistics and a manifest",
                          description="Compute every sequence's PoseNet input blocks, ControlNet input and labels "

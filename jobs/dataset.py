@@ -52,6 +52,8 @@ from ingest.dataset_files import (
     list_sequences,
     read_sequence,
     read_split,
+    write_sequence,
+    write_split,
 )
 from sim.chairs import SEAT_HEIGHT_RANGE_M, ChairParameters, chair_mesh
 from synth.chair import ChairMesh
@@ -177,6 +179,34 @@ def cmu_sequences(cmu_dir: Path = CMU_DIR) -> list[DatasetSequence]:
         "interaction": "locomotion", "source": f"cmu {paths[CMU_WALK].name}", "chair": chair_meta,
         "stool_off_path_m": STOOL_OFF_PATH_M, "hand_contacts": "none in the data: all False, targets NaN"}))
     return out
+
+
+# ---- procedural sequences ---------------------------------------------------------------------------
+def make_dataset(out: Path, sequences: int, seed: int = 0) -> dict:
+    """``sequences`` procedural human-chair interactions (sim.interactions, table 1's shares, each type
+    at least once from 6 on) written into the dataset layout under ``out``, with a split drawn by
+    draw_split(seed). Returns a summary (names, counts per type, frames, split)."""
+    from sim.interactions import generate_interactions
+
+    if sequences < 1:
+        raise UsageError(f"--sequences must be at least 1, not {sequences}")
+    names, counts, frames = [], {}, 0
+    for k, item in enumerate(generate_interactions(sequences, seed)):
+        name = f"{item.kind}_{k:04d}"
+        vertices, triangles = chair_mesh(item.chair)
+        meta = {"interaction": item.kind, "source": "sim.interactions", "seed": int(item.seed),
+                "chair": {key: (value if not isinstance(value, np.generic) else value.item())
+                          for key, value in asdict(item.chair).items()},
+                "contact_regions": list(item.regions)}
+        write_sequence(out, DatasetSequence(name, item.motion, item.hand_contacts, item.hand_targets, vertices,
+                                            triangles, meta))
+        names.append(name)
+        counts[item.kind] = counts.get(item.kind, 0) + 1
+        frames += item.motion.frame_count
+    split = draw_split(names, seed)
+    write_split(out, split["train"], split["test"])
+    return {"out": str(out), "sequences": len(names), "by_interaction": counts, "frames": frames,
+            "minutes": round(frames / SERIES_FPS / 60.0, 2), "train": len(split["train"]), "test": len(split["test"])}
 
 
 # ---- splits and statistics ------------------------------------------------------------------------
@@ -368,6 +398,9 @@ def inspect_dataset(root: Path, png: Path | None = None) -> dict:
 
 
 def run(args) -> int:
+    if args.dataset_command == "make":
+        print(json.dumps(make_dataset(args.out, args.sequences, args.seed)))
+        return 0
     if args.dataset_command == "build":
         manifest = build_dataset(args.from_, args.out, args.split_seed, args.phases)
         print(json.dumps({"out": str(args.out), "sequences": len(manifest["sequences"]),

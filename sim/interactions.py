@@ -20,7 +20,7 @@ and out from the arm's own pose by a quintic ramp; the contact frames are those 
 
 Kinds: "right_hand" / "left_hand" (one hand touches: the armrest top, the seat's side edge, or
 the backrest's top at that side), "both_hands" (both at once), "no_contact" (sits, hands on the thighs
-or hanging, no touch), "free" (a random mix of the above while seated, at least one touch),
+or hanging, no touch), "free_interaction" (a random mix of the above while seated, at least one touch),
 "locomotion" (walks up to the chair, stops, turns and walks away without sitting).
 """
 from __future__ import annotations
@@ -33,6 +33,7 @@ import numpy as np
 from body.motion import Motion
 from body.skeleton import JOINT_INDEX, Skeleton, forward_kinematics, skeleton_from_height
 from core.errors import UsageError
+from ingest.dataset_files import INTERACTION_TYPES
 from sim.capture import (
     ARMS_THIGHS,
     CHANNELS,
@@ -55,8 +56,8 @@ from sim.chairs import ChairParameters, contact_regions, random_chair_parameters
 J = JOINT_INDEX
 # Table 1 of the COUCH supplementary: the interaction types and their shares of the dataset (%).
 INTERACTION_SHARES = {"right_hand": 17.3, "left_hand": 14.0, "both_hands": 28.9, "no_contact": 17.4,
-                      "free": 15.2, "locomotion": 7.2}
-INTERACTION_TYPES = tuple(INTERACTION_SHARES)
+                      "free_interaction": 15.2, "locomotion": 7.2}
+assert tuple(INTERACTION_SHARES) == INTERACTION_TYPES  # the dataset layout's names, in table 1's order
 HANDS = ("right", "left")  # hand_contacts / hand_targets column order (synth.labels' order)
 HAND_CLEARANCE_M = 0.015  # the hand joint this far above the touched surface (the palm's flesh)
 REACH_SHARE = 0.93  # a target is used only within this share of the arm's length from the shoulder
@@ -257,7 +258,7 @@ class _InteractionScript(_Script):
             for _ in range(int(self.rng.integers(1, 3))):
                 self.touch(HANDS, allow_back=False)
             return
-        if kind == "free":
+        if kind == "free_interaction":
             actions = [("right",), ("left",), HANDS, ()]
             plan = [actions[int(self.rng.integers(3))]] + [actions[int(self.rng.integers(4))]
                                                            for _ in range(int(self.rng.integers(1, 3)))]

@@ -263,3 +263,20 @@ def test_split_seed_draws_a_reproducible_split_instead_of_the_folders(layout_dir
                      "--split-seed", "5"]) == 0
     split = json.loads((out / "manifest.json").read_text())["split"]
     assert split == draw_split(["sit_a", "sit_b", "sit_c"], 5) and len(split["test"]) == 1
+
+
+def test_dataset_make_writes_every_interaction_type_into_the_layout_with_a_split(tmp_path):
+    import cli
+    from ingest.dataset_files import INTERACTION_TYPES, list_sequences, read_sequence, read_split
+
+    out = tmp_path / "made"
+    assert cli.main(["dataset", "make", "--out", str(out), "--sequences", "6", "--seed", "4"]) == 0
+    names = list_sequences(out)
+    assert len(names) == 6
+    kinds = {read_sequence(out, n).interaction for n in names}
+    assert kinds == set(INTERACTION_TYPES)  # each of table 1's types once when N >= 6
+    split = read_split(out)
+    assert sorted(split["train"] + split["test"]) == sorted(names) and split["test"]
+    touching = [read_sequence(out, n) for n in names if read_sequence(out, n).interaction == "both_hands"][0]
+    assert touching.hand_contacts.any(axis=0).all()  # both hands touch the chair
+    assert cli.main(["dataset", "make", "--out", str(tmp_path / "none"), "--sequences", "0"]) == 2

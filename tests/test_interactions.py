@@ -77,10 +77,10 @@ def test_sides_are_the_smpl_sides(generated):
 
 
 def test_reproducible():
-    a, b = generate_interaction("free", 7), generate_interaction("free", 7)
+    a, b = generate_interaction("free_interaction", 7), generate_interaction("free_interaction", 7)
     assert np.array_equal(a.motion.poses, b.motion.poses) and a.chair == b.chair
     assert np.array_equal(a.hand_targets, b.hand_targets, equal_nan=True)
-    assert not np.array_equal(generate_interaction("free", 8).motion.trans[:1], a.motion.trans[:1])
+    assert not np.array_equal(generate_interaction("free_interaction", 8).motion.trans[:1], a.motion.trans[:1])
 
 
 def test_counts_follow_table_1():
@@ -91,7 +91,7 @@ def test_counts_follow_table_1():
         counts = interaction_counts(n)
         assert sum(counts.values()) == n and min(counts.values()) >= 1
     assert interaction_counts(3) == {"right_hand": 1, "left_hand": 0, "both_hands": 1, "no_contact": 1,
-                                     "free": 0, "locomotion": 0}
+                                     "free_interaction": 0, "locomotion": 0}
 
 
 def test_generate_interactions():
