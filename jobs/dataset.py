@@ -71,8 +71,7 @@ PELVIS_ABOVE_SEAT_M = 0.09
 SEATED_DROP_M = 0.06  # seated: the pelvis this far below its standing height (the 90th percentile) ...
 SEATED_SPEED_M_S = 0.15  # ... and its ground speed under this
 STOOL_OFF_PATH_M = 1.0  # the walk's stool stands this far to the side of the path's midpoint
-# The stool: no back, no armrests, four legs. sim.chairs stops at SEAT_HEIGHT_RANGE_M (ordinary chairs);
-# a higher stool is that chair with its legs lengthened (``stool_mesh``).
+# The stool: no back, no armrests, four legs (sim.chairs, whose seats reach bar-stool heights).
 STOOL = {"seat_width_m": 0.40, "seat_depth_m": 0.40, "seat_thickness_m": 0.04, "legs": "four",
          "leg_thickness_m": 0.035, "back": False, "armrests": False}
 PLOT_SEQUENCES = 4
@@ -103,23 +102,14 @@ def _yaw_transform(origin_xy, facing_xy) -> RigidTransform:
 
 # ---- the CMU source ---------------------------------------------------------------------------------
 def stool_mesh(seat_height_m: float) -> tuple[np.ndarray, np.ndarray, dict]:
-    """A four-legged stool (sim.chairs, STOOL) whose seat top is at ``seat_height_m``, and its meta.
-
-    sim.chairs makes seats up to SEAT_HEIGHT_RANGE_M[1] (0.55 m); the CMU stool is higher (about
-    0.80 m). A higher stool is the 0.55 m one with every vertex above the floor raised by the
-    difference: only the legs get longer (their floor ends stay at z = 0), the seat and the 0.1 mm
-    gaps between parts keep their sizes, and the mesh stays closed and outward-facing."""
+    """A four-legged stool (sim.chairs, STOOL) whose seat top is at ``seat_height_m``, and its meta."""
     lo, hi = SEAT_HEIGHT_RANGE_M
-    if not (lo <= seat_height_m <= 1.2):
-        raise InputError(f"the seated pelvis implies a seat {seat_height_m:.2f} m high, outside {lo}-1.2 m: "
+    if not (lo <= seat_height_m <= hi):
+        raise InputError(f"the seated pelvis implies a seat {seat_height_m:.2f} m high, outside {lo}-{hi} m: "
                          "is this a sitting clip?")
-    params = ChairParameters(seat_height_m=min(seat_height_m, hi), **STOOL)
+    params = ChairParameters(seat_height_m=seat_height_m, **STOOL)
     vertices, triangles = chair_mesh(params)
-    lift = seat_height_m - params.seat_height_m
-    vertices = vertices.copy()
-    vertices[vertices[:, 2] > 0.0, 2] += lift
-    meta = {"generator": "sim.chairs", "parameters": asdict(params), "seat_height_m": round(seat_height_m, 4),
-            "legs_lengthened_m": round(lift, 4)}
+    meta = {"generator": "sim.chairs", "parameters": asdict(params), "seat_height_m": round(seat_height_m, 4)}
     return vertices, triangles, meta
 
 

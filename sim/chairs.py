@@ -32,9 +32,11 @@ from core.errors import UsageError
 # four corner legs; a central column on a base plate; a solid block from the floor to the seat top
 LEG_KINDS = ("four", "pedestal", "none")
 
-# Ranges every ChairParameters must respect (m, degrees for the tilt). Seat heights 0.38 to 0.55 m: ordinary
-# dining and office chairs and low stools (issue 11's range); bar stools and lounge chairs are out.
-SEAT_HEIGHT_RANGE_M = (0.38, 0.55)
+# Ranges every ChairParameters must respect (m, degrees for the tilt). Seat heights up to 0.90 m take bar
+# stools (the CMU clips' high stool stands 0.80 m); the random draws keep to DRAW_SEAT_HEIGHT_RANGE_M,
+# ordinary dining and office chairs and low stools (issue 11's range).
+SEAT_HEIGHT_RANGE_M = (0.38, 0.90)
+DRAW_SEAT_HEIGHT_RANGE_M = (0.38, 0.55)
 SEAT_WIDTH_RANGE_M = (0.30, 0.80)
 SEAT_DEPTH_RANGE_M = (0.30, 0.70)
 SEAT_THICKNESS_RANGE_M = (0.02, 0.12)
@@ -163,7 +165,7 @@ def random_chair_parameters(rng: np.random.Generator | int | None = None) -> Cha
     armrest_width = u(0.04, min(0.08, 0.5 * (seat_width - MIN_SITTING_WIDTH_M) - 0.01) if armrests else 0.08)
     back_height = u(max(0.25, armrest_height + 0.12), 0.60)
     return ChairParameters(
-        seat_height_m=u(*SEAT_HEIGHT_RANGE_M), seat_width_m=seat_width, seat_depth_m=seat_depth,
+        seat_height_m=u(*DRAW_SEAT_HEIGHT_RANGE_M), seat_width_m=seat_width, seat_depth_m=seat_depth,
         seat_thickness_m=u(0.03, 0.08), legs=legs, leg_thickness_m=leg_thickness,
         back=back, back_height_m=back_height, back_thickness_m=u(0.025, 0.06), back_tilt_deg=u(0.0, 20.0),
         armrests=armrests, armrest_height_m=armrest_height, armrest_width_m=armrest_width,

@@ -17,7 +17,7 @@ from core.errors import UsageError
 from sim.chairs import (
     CONTACT_SPACING_M,
     LEG_KINDS,
-    SEAT_HEIGHT_RANGE_M,
+    DRAW_SEAT_HEIGHT_RANGE_M,
     ChairParameters,
     chair_mesh,
     chair_parts,
@@ -145,7 +145,7 @@ def test_the_legs_carry_the_seat_from_the_floor_to_within_a_fraction_of_a_millim
 
 # ---- the parameters ---------------------------------------------------------------------------------
 BAD_VALUES = [
-    ("seat_height_m", 0.30), ("seat_height_m", 0.60), ("seat_height_m", float("nan")),
+    ("seat_height_m", 0.30), ("seat_height_m", 0.95), ("seat_height_m", float("nan")),
     ("seat_width_m", 0.10), ("seat_width_m", 2.0), ("seat_depth_m", 0.0), ("seat_depth_m", float("inf")),
     ("seat_thickness_m", -0.05), ("seat_thickness_m", 0.3), ("leg_thickness_m", 0.0), ("leg_thickness_m", 0.5),
     ("back_height_m", 0.01), ("back_height_m", 1.5), ("back_thickness_m", 0.5), ("back_tilt_deg", -5.0),
@@ -190,7 +190,7 @@ def test_the_same_seed_gives_the_same_chair_and_mesh_and_other_seeds_differ():
 def test_random_chairs_include_stools_backs_armrests_every_leg_kind_and_seat_heights_across_the_range():
     draws = [random_chair_parameters(seed) for seed in range(300)]
     heights = np.array([p.seat_height_m for p in draws])
-    lo, hi = SEAT_HEIGHT_RANGE_M
+    lo, hi = DRAW_SEAT_HEIGHT_RANGE_M
     assert heights.min() >= lo and heights.max() <= hi
     assert heights.min() < lo + 0.02 and heights.max() > hi - 0.02 and abs(np.median(heights) - 0.5 * (lo + hi)) < 0.02
     assert sum(not p.back and not p.armrests for p in draws) > 40  # stools
@@ -231,4 +231,4 @@ def test_parameters_are_frozen_and_replace_revalidates():
     with pytest.raises(dataclasses.FrozenInstanceError):
         p.seat_height_m = 0.5  # type: ignore[misc]
     with pytest.raises(UsageError):
-        dataclasses.replace(p, seat_height_m=0.9)
+        dataclasses.replace(p, seat_height_m=0.95)
