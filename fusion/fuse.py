@@ -171,12 +171,17 @@ def _summary(values: np.ndarray) -> dict:
             "p99": float(np.percentile(v, 99)), "max": float(v.max())}
 
 
+def valid_fit_frames(fits) -> np.ndarray:
+    """(F,) the Kinect fit frames that are marked valid and hold finite poses and translations."""
+    return np.asarray(fits.valid, bool) & np.all(np.isfinite(fits.poses), axis=1) & np.all(np.isfinite(fits.trans), axis=1)
+
+
 def sync_inputs(imu: Motion, fits, skeleton: Skeleton, *, imu_local: np.ndarray | None = None,
                 fit_local: np.ndarray | None = None) -> tuple[tuple, dict]:
     """The arguments fuse hands fusion.sync.estimate_time_sync for these inputs: (args, kwargs).
     A function of its own so that benchmarks/sync.py measures the sync exactly as fuse runs it;
     imu_local / fit_local: the inputs' local rotation matrices where the caller has them already."""
-    fit_valid = np.asarray(fits.valid, bool) & np.all(np.isfinite(fits.poses), axis=1) & np.all(np.isfinite(fits.trans), axis=1)
+    fit_valid = valid_fit_frames(fits)
     imu_local = _smpl_local(imu.poses) if imu_local is None else imu_local
     fit_local = _smpl_local(np.nan_to_num(fits.poses)) if fit_local is None else fit_local
     fit_joints = joint_positions(skeleton, fit_local, np.nan_to_num(np.asarray(fits.trans, np.float64)))
@@ -201,7 +206,7 @@ def fuse(imu: Motion, fits, options: FuseOptions = FuseOptions(), *, skeleton: S
     fallbacks: list[str] = []
     if imu.frame_count < 2 or int(np.count_nonzero(imu.valid)) < 2:
         raise InputError("the inertial sequence has fewer than two valid frames")
-    fit_valid = np.asarray(fits.valid, bool) & np.all(np.isfinite(fits.poses), axis=1) & np.all(np.isfinite(fits.trans), axis=1)
+    fit_valid = valid_fit_frames(fits)
     if not fit_valid.any():
         raise InputError("every Kinect frame is invalid: nothing places the body in the scene")
     skeleton = skeleton or skeleton_from_motion(imu)

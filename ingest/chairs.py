@@ -24,6 +24,18 @@ MESH_SEED = 0
 MAX_CHAIR_EXTENT_M = 5.0  # a chair larger than this is a mesh in mm or cm, not metres
 
 
+def check_chair_vertices(vertices: np.ndarray, where: str) -> None:
+    """InputError naming ``where`` for a non-finite vertex or a chair larger than MAX_CHAIR_EXTENT_M
+    (a mesh in millimetres or centimetres). The surface points sampled on the triangles lie within
+    the vertices' box, so the vertices' extent is the chair's."""
+    if not np.all(np.isfinite(vertices)):
+        raise InputError(f"{where}: vertex {int(np.argmin(np.isfinite(vertices).all(axis=1)))} is not finite")
+    extent = float(np.max(vertices.max(axis=0) - vertices.min(axis=0)))
+    if extent > MAX_CHAIR_EXTENT_M:
+        raise InputError(f"{where}: the chair is {extent:.1f} units across: chair meshes are in metres "
+                         "(is this one in millimetres or centimetres?)")
+
+
 # ---- per-frame poses ------------------------------------------------------------------------------
 def _frame_rotation(where: str, frame: int, encoding: str, value) -> np.ndarray:
     """One frame's rotation from its encoding -> (3, 3); InputError naming the frame when bad."""
@@ -141,6 +153,17 @@ def load_chair_poses(path) -> ChairPoses:
 
 
 # ---- the mesh ---------------------------------------------------------------------------------------
+def _read_triangle_mesh(path: Path):
+    """open3d's triangle mesh of ``path`` (empty where the file holds none), its warnings silenced;
+    InputError for a missing file."""
+    import open3d as o3d
+
+    if not path.is_file():
+        raise InputError(f"{path}: no such chair mesh file")
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        return o3d.io.read_triangle_mesh(str(path))
+
+
 def load_chair_mesh(path, *, samples: int = MESH_SAMPLES, seed: int = MESH_SEED) -> np.ndarray:
     """Surface points (P, 3) m in mesh coordinates of a chair mesh (.ply, .obj, ... anything
     open3d reads) or point cloud: the vertices plus ``samples`` points sampled uniformly on the
@@ -152,26 +175,19 @@ def load_chair_mesh(path, *, samples: int = MESH_SAMPLES, seed: int = MESH_SEED)
     import open3d as o3d
 
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such chair mesh file")
+    mesh = _read_triangle_mesh(path)
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        mesh = o3d.io.read_triangle_mesh(str(path))
         vertices = np.asarray(mesh.vertices, dtype=np.float64)
         if vertices.size == 0:
             vertices = np.asarray(o3d.io.read_point_cloud(str(path)).points, dtype=np.float64)
         if vertices.size == 0:
             raise InputError(f"{path}: not a readable mesh or point cloud, or it has no vertices")
-        if not np.all(np.isfinite(vertices)):
-            raise InputError(f"{path}: vertex {int(np.argmin(np.isfinite(vertices).all(axis=1)))} is not finite")
+        check_chair_vertices(vertices, str(path))
         points = vertices
         if len(mesh.triangles) > 0 and samples > 0:
             o3d.utility.random.seed(int(seed))
             sampled = np.asarray(mesh.sample_points_uniformly(number_of_points=int(samples)).points)
             points = np.concatenate([vertices, sampled])
-    extent = float(np.max(points.max(axis=0) - points.min(axis=0)))
-    if extent > MAX_CHAIR_EXTENT_M:
-        raise InputError(f"{path}: the chair is {extent:.1f} units across: chair meshes are in metres "
-                         "(is this one in millimetres or centimetres?)")
     return points
 
 
@@ -197,23 +213,13 @@ def load_chair_triangles(path) -> tuple[np.ndarray, np.ndarray]:
     and checks them). InputError for a missing or unreadable file, a file without triangles (a
     point cloud is no mesh: the sensors need a surface), non-finite vertices, or a chair larger than
     MAX_CHAIR_EXTENT_M (a mesh in millimetres or centimetres)."""
-    import open3d as o3d
-
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such chair mesh file")
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        mesh = o3d.io.read_triangle_mesh(str(path))
+    mesh = _read_triangle_mesh(path)
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     triangles = np.asarray(mesh.triangles, dtype=np.int64)
     if vertices.size == 0 or triangles.size == 0:
         raise InputError(f"{path}: not a triangle mesh (no vertices or no triangles): the chair needs a surface")
-    if not np.all(np.isfinite(vertices)):
-        raise InputError(f"{path}: vertex {int(np.argmin(np.isfinite(vertices).all(axis=1)))} is not finite")
-    extent = float(np.max(vertices.max(axis=0) - vertices.min(axis=0)))
-    if extent > MAX_CHAIR_EXTENT_M:
-        raise InputError(f"{path}: the chair is {extent:.1f} units across: chair meshes are in metres "
-                         "(is this one in millimetres or centimetres?)")
+    check_chair_vertices(vertices, str(path))
     return vertices, triangles
 
 

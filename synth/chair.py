@@ -15,8 +15,8 @@ import numpy as np
 
 from core.errors import InputError, UsageError
 from fusion.align import RigidTransform, yaw_matrix
+from ingest.chairs import check_chair_vertices
 
-MAX_CHAIR_EXTENT_M = 5.0  # as ingest.chairs: a chair larger than this is a mesh in mm or cm
 INSIDE_RAYS = 5  # parity votes per point (unanimous: decided; split: the winding number decides)
 # Fixed, well spread, not axis-aligned directions (a Fibonacci sphere turned by 0.3 rad): a ray along
 # an axis would graze the faces and edges of a box-built chair. Fixed: the same input, the same values.
@@ -45,16 +45,11 @@ class ChairMesh:
         where = self.name or "chair mesh"
         if v.ndim != 2 or v.shape[1] != 3 or v.shape[0] < 3:
             raise InputError(f"{where}: vertices must be (V >= 3, 3), not {v.shape}")
-        if not np.all(np.isfinite(v)):
-            raise InputError(f"{where}: vertex {int(np.argmin(np.isfinite(v).all(axis=1)))} is not finite")
+        check_chair_vertices(v, where)
         if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0 or f.dtype.kind not in "iu":
             raise InputError(f"{where}: triangles must be (F >= 1, 3) vertex indices, not {f.dtype} {f.shape}")
         if f.min() < 0 or f.max() >= v.shape[0]:
             raise InputError(f"{where}: a triangle names vertex {int(f.max())}, the mesh has {v.shape[0]}")
-        extent = float(np.max(v.max(axis=0) - v.min(axis=0)))
-        if extent > MAX_CHAIR_EXTENT_M:
-            raise InputError(f"{where}: the chair is {extent:.1f} units across: chair meshes are in metres "
-                             "(is this one in millimetres or centimetres?)")
         if not isinstance(self.placement, RigidTransform):
             raise UsageError(f"placement must be a fusion.align.RigidTransform, not {type(self.placement).__name__}")
         object.__setattr__(self, "vertices", v)
