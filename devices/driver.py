@@ -13,7 +13,9 @@ and the arrival time its clock estimate needs. Items decoded from a chunk follow
 
 Link events go to ``on_event`` as core.samples.LinkEvent:
 
-- "disconnected" when the transport fails (serial port or HID device unplugged); the driver then
+- "disconnected" when the transport fails (serial port or HID device unplugged). The decoders are
+  finished first (their partial frames counted as truncated): bytes read after the link comes back
+  never continue a frame begun before it, as a spliced frame can pass an 8-bit checksum. The driver then
   tries to reopen it every ``reconnect_interval_s``, reporting "reconnect_failed" once per outage;
 - "connected" when the transport opens (detail says how many reconnects so far); the decoders'
   ``on_connect()`` runs again so a device that needs start-up commands gets them again;
@@ -301,6 +303,9 @@ class DeviceDriver:
         if self.transport is not None:
             self.transport.close()
             self.transport = None
+        for decoder in self.decoders.values():
+            for item in decoder.finish():
+                self._deliver(item, out)
         self.counts.disconnects += 1
         self._next_open = time.monotonic() + self.reconnect_interval_s
         self._event("disconnected", out, detail=detail)

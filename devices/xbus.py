@@ -901,14 +901,16 @@ class Decoder(DecoderBase):
         n = len(payload)
         off = 0
         while off < n:
+            # items that do not tile the payload mean a corrupt frame (bytes lost inside a frame whose
+            # 8-bit checksum still passed): none of its items can be trusted, so no sample
             if n - off < 3:
-                count_error("bad_length", f"{n - off} stray bytes at the end of an MTData2 payload")
-                break
+                count_error("bad_length", f"{n - off} stray bytes at the end of an MTData2 payload; frame dropped")
+                return None
             did, size = _ITEM_HEADER.unpack_from(payload, off)
             off += 3
             if off + size > n:
-                count_error("bad_length", f"data id 0x{did:04X} size {size} overruns the payload")
-                break
+                count_error("bad_length", f"data id 0x{did:04X} size {size} overruns the payload; frame dropped")
+                return None
             codec = table.get(did)
             if codec is None:
                 count_error("unknown_data_id", f"0x{did:04X}")

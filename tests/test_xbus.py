@@ -313,10 +313,13 @@ def test_unknown_data_id_is_skipped_by_its_size():
     np.testing.assert_array_equal(sample.acceleration[0], [1, 2, 3])
 
 
-def test_item_size_overrunning_the_payload_or_not_matching_its_id_is_bad_length():
+def test_items_not_tiling_the_payload_drop_the_whole_frame_and_a_size_not_matching_its_id_drops_the_item():
     overrun = item(0x1020, b"\x00\x02") + struct.pack(">HB", 0x4020, 40) + bytes(12)
-    (sample,), dec = decode_all(frame(0x36, overrun))
-    assert sample.counter == 2 and sample.acceleration is None and dec.errors["bad_length"] == 1
+    out, dec = decode_all(frame(0x36, overrun))
+    assert samples(out) == [] and dec.errors["bad_length"] == 1
+    stray = item(0x1020, b"\x00\x02") + b"\x40\x20"
+    out, dec = decode_all(frame(0x36, stray))
+    assert samples(out) == [] and dec.errors["bad_length"] == 1
     wrong = item(0x4020, bytes(8)) + item(0x1020, b"\x00\x03")
     (sample,), dec = decode_all(frame(0x36, wrong))
     assert sample.counter == 3 and dec.errors["bad_length"] == 1
