@@ -185,9 +185,11 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Compute every sequence's PoseNet input blocks, ControlNet input and labels "
                                      "(OUT/<name>.npz), the train split's mean and std (OUT/stats.npz) and "
                                      "OUT/manifest.json.")
-    q.add_argument("--from", dest="from_", required=True, metavar="motions:DIR|cmu",
-                   help="a dataset folder (per sequence motion.npz, chair.ply, meta.json; split.json), or cmu: "
-                        "../shared/data/real/cmu's 14_27 and 07_01 with a generated stool")
+    q.add_argument("--from", dest="from_", required=True, metavar="motions:DIR|couch:DIR|motiondata:DIR|cmu",
+                   help="motions:DIR a dataset folder (per sequence motion.npz, chair.ply, meta.json; split.json); "
+                        "couch:DIR the COUCH dataset in its published layout; motiondata:DIR Unity MotionData clips "
+                        "(*.asset) with chair meshes beside them; cmu: ../shared/data/real/cmu's 14_27 and 07_01 "
+                        "with a generated stool")
     q.add_argument("--out", required=True, type=Path, metavar="OUT", help="the folder the features go to")
     q.add_argument("--split-seed", type=int, metavar="S",
                    help="draw a new train/test split with this seed instead of DIR's split.json (cmu: default 0)")

@@ -9,6 +9,12 @@ another version of the code.
 build --from SOURCE --out OUT:
 - SOURCE ``motions:DIR``: a dataset folder (ingest.dataset_files: per sequence a 30 fps Motion in the
   chair frame with its hand contacts and targets, the chair mesh, meta.json; DIR/split.json).
+- SOURCE ``couch:DIR``: the COUCH dataset in its published layout (BEHAVE's: sequence folders of
+  per-frame SMPL-H fits and chair fits, objects/, split.json), read by ingest.couch_dataset and put into
+  the chair frame by jobs.dataset_couch (its docstring: the chair pose averaged, the floor found, the
+  hands' contacts labelled from the geometry).
+- SOURCE ``motiondata:DIR``: Unity MotionData clips (*.asset, the COUCH and SAMP Unity captures) with
+  their chair meshes beside them or a stool under the seated pelvis (jobs.dataset_motiondata).
 - SOURCE ``cmu``: the two CMU clips in ../shared/data/real/cmu (beside the project): 14_27 (a person
   sitting down on a high stool and getting up, twice) with a stool made by sim.chairs placed under
   the seated pelvis, and 07_01 (a walk) with the same stool 1 m off its path, as locomotion. The CMU
@@ -244,7 +250,17 @@ def _source(spec: str) -> tuple[list[DatasetSequence], dict | None, str]:
         if not names:
             raise InputError(f"{root}: no sequence folders")
         return [read_sequence(root, n) for n in names], read_split(root), f"motions {root}"
-    raise UsageError(f"--from must be motions:DIR or cmu, not {spec!r}")
+    if spec.startswith("couch:") and len(spec) > len("couch:"):
+        from jobs.dataset_couch import couch_sequences  # it imports this module: a late import
+
+        root = Path(spec[len("couch:"):])
+        return (*couch_sequences(root, log=sys.stderr), f"couch {root}")
+    if spec.startswith("motiondata:") and len(spec) > len("motiondata:"):
+        from jobs.dataset_motiondata import motiondata_sequences  # it imports this module: a late import
+
+        root = Path(spec[len("motiondata:"):])
+        return (*motiondata_sequences(root), f"motiondata {root}")
+    raise UsageError(f"--from must be motions:DIR, couch:DIR, motiondata:DIR or cmu, not {spec!r}")
 
 
 def build_dataset(spec: str, out: Path, split_seed: int | None = None, phases: str = "starke",

@@ -193,7 +193,7 @@ def test_stats_come_from_the_train_split_only_with_zero_std_set_to_one(built):
 
 def test_a_bad_source_is_one_sentence_and_exit_2(tmp_path, capsys):
     assert cli.main(["dataset", "build", "--from", "somewhere", "--out", str(tmp_path)]) == 2
-    assert "--from must be motions:DIR or cmu" in capsys.readouterr().err
+    assert "--from must be motions:DIR, couch:DIR, motiondata:DIR or cmu" in capsys.readouterr().err
     assert cli.main(["dataset", "build", "--from", f"motions:{tmp_path / 'none'}", "--out", str(tmp_path)]) == 2
     assert "no such dataset folder" in capsys.readouterr().err
 
