@@ -13,7 +13,9 @@ wrist at a contact, left wrist at a contact, right ankle on the floor, left ankl
   speed with hysteresis; the Motion's own flags where it carries them).
 Hand targets: per frame and hand, the point of the contact it is in, else of its next contact, from
 the first frame the pelvis is on the seat on (the published code's rule: a target is what the hand
-goes to next while seated; NaN where none).
+goes to next while seated; NaN where none). A contact before the first seated frame (a hand on an
+armrest while sitting down) still has its own point as target on its frames: a hand in contact
+always has a target (the dataset layout's rule, ingest.dataset_files).
 """
 from __future__ import annotations
 
@@ -88,6 +90,8 @@ def interaction_labels(motion, chair: ChairMesh, *, hand_contact_m: float = HAND
                 nxt += 1
             if nxt < len(hand_runs):
                 targets[f, k] = points[hand_runs[nxt][0], k]
+        for a, b in hand_runs:
+            targets[a:b, k] = points[a, k]
 
     if motion.contacts_known:
         feet = motion.foot_contacts

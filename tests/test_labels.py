@@ -28,7 +28,7 @@ def scripted(frames: int, pelvis: np.ndarray, right_hand: np.ndarray, contacts: 
                   foot_contacts=contacts)
 
 
-def test_a_hand_resting_on_the_seat_for_half_a_second_is_a_contact_and_a_brush_of_0_1_s_is_not():
+def test_a_hand_resting_on_the_seat_for_half_a_second_is_a_contact_with_its_own_target_and_a_brush_of_0_1_s_is_not():
     frames = 90
     pelvis = np.tile([1.5, 0.0, 0.95], (frames, 1))  # standing 1.5 m in front: never seated
     hand = np.tile([0.8, 0.0, 1.0], (frames, 1))
@@ -40,7 +40,10 @@ def test_a_hand_resting_on_the_seat_for_half_a_second_is_a_contact_and_a_brush_o
     np.testing.assert_allclose(out.hand_points[45, 0], [0.1, -0.1, SEAT_TOP], atol=1e-6)  # on the surface
     assert np.isnan(out.hand_points[20]).all()
     assert not out.labels[:, LABELS.index("pelvis")].any()
-    assert np.isnan(out.hand_targets).all()  # no target before the person sits
+    # never seated: no target to go to next, but a hand in contact has its own point as target
+    np.testing.assert_allclose(out.hand_targets[40:55, 0], np.tile([0.1, -0.1, SEAT_TOP], (15, 1)), atol=1e-6)
+    assert np.isnan(out.hand_targets[:40]).all() and np.isnan(out.hand_targets[55:]).all()
+    assert np.isnan(out.hand_targets[:, 1]).all()
 
 
 def test_the_pelvis_over_the_seat_is_seated_and_hand_targets_start_at_the_first_seated_frame():
