@@ -125,21 +125,40 @@ def score(joints: np.ndarray, poses: np.ndarray, time: np.ndarray, truth: Motion
         "jitter_ratio": _r(jitter),
         "ends_ratio": _r(ends),
         "planted_max_deviation_cm": _r(_planted_deviation_cm(j, contacts)),
+        **_truly_planted(j, at.joints, contacts),
     }
 
 
-def _planted_deviation_cm(joints: np.ndarray, contacts: np.ndarray) -> float:
-    """The largest distance of a foot joint from its mean over a true contact run (cm), over all runs."""
+def _run_deviations_cm(joints: np.ndarray, contacts: np.ndarray) -> list[tuple[int, int, int, float]]:
+    """(foot point, start, end, the largest distance of the point from its mean over the run, cm) per
+    contact run of two frames or more."""
     from body.contacts import contact_points
 
     feet = contact_points(joints)
-    worst = 0.0
+    out = []
     for k in range(contacts.shape[1]):
         for a, b in metrics.contact_runs(contacts[:, k]):
             if b - a >= 2:
                 pts = feet[a:b, k]
-                worst = max(worst, float(np.linalg.norm(pts - pts.mean(0), axis=1).max()))
-    return 100.0 * worst
+                out.append((k, a, b, 100.0 * float(np.linalg.norm(pts - pts.mean(0), axis=1).max())))
+    return out
+
+
+def _planted_deviation_cm(joints: np.ndarray, contacts: np.ndarray) -> float:
+    """The largest distance of a foot joint from its mean over a true contact run (cm), over all runs."""
+    return max((d for *_, d in _run_deviations_cm(joints, contacts)), default=0.0)
+
+
+def _truly_planted(joints: np.ndarray, truth_joints: np.ndarray, contacts: np.ndarray) -> dict:
+    """The planted measure on the contact runs where the truth's own foot point is planted (within
+    PLANTED_TARGET_CM of its run mean). The real clips' contacts come from a detector on the optical
+    truth, whose runs include heel roll and toe pivots of several cm: there a method that followed the
+    truth exactly would "fail" the plain measure, so the target is checked on the runs that are planted."""
+    truth_runs = _run_deviations_cm(truth_joints, contacts)
+    method_runs = {(k, a, b): d for k, a, b, d in _run_deviations_cm(joints, contacts)}
+    planted = [(k, a, b) for k, a, b, d in truth_runs if d <= PLANTED_TARGET_CM]
+    return {"planted_max_on_truly_planted_runs_cm": _r(max((method_runs[r] for r in planted), default=None)),
+            "truly_planted_runs": f"{len(planted)} of {len(truth_runs)}"}
 
 
 def rigidly_aligned(joints: np.ndarray, truth_joints: np.ndarray) -> np.ndarray:
@@ -239,9 +258,11 @@ def _targets(fused: dict, imu: dict, kinect: dict, offset_error_ms: float | None
                          jit is not None and abs(jit - 1.0) <= JITTER_TOLERANCE),
         "ends": _check(fused["ends_ratio"], f"first/last {ENDS_FRAMES} frames <= {ENDS_TARGET}x the median error",
                        fused["ends_ratio"] is not None and fused["ends_ratio"] <= ENDS_TARGET),
-        "planted_feet": _check(fused["planted_max_deviation_cm"], f"<= {PLANTED_TARGET_CM} cm on true contact runs",
-                               fused["planted_max_deviation_cm"] is not None
-                               and fused["planted_max_deviation_cm"] <= PLANTED_TARGET_CM),
+        "planted_feet": _check(fused["planted_max_on_truly_planted_runs_cm"],
+                               f"<= {PLANTED_TARGET_CM} cm on the true contact runs where the truth is planted "
+                               f"({fused['truly_planted_runs']})",
+                               fused["planted_max_on_truly_planted_runs_cm"] is not None
+                               and fused["planted_max_on_truly_planted_runs_cm"] <= PLANTED_TARGET_CM),
     }
 
 

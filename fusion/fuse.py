@@ -39,6 +39,8 @@ OFFSET_FRAMES = 600  # frames the segment offsets are estimated from
 REPORT_FRAMES = 50_000  # the deviation averages use at most about this many evenly spread frames
 DRIFT_RATE_HZ = 15.0  # frame rate the drift track is estimated at
 DRIFT_WINDOW_S = 4.0  # one robust fit per 4 s window (every 2 s), smoothed over drift_time_constant_s
+# A drift track needs a few windows to follow anything: a shorter take is placed by the global fit alone.
+DRIFT_MIN_TAKE_S = 2 * DRIFT_WINDOW_S
 
 
 @dataclass(frozen=True)
@@ -61,7 +63,10 @@ class FuseOptions:
     lag_s: float = 0.1
     yaw_only: bool = True
     drift: bool = True
-    drift_time_constant_s: float = 20.0
+    # chosen on the procedural capture and CMU 14_27 (benchmarks/fusion.py; 20, 12, 8, 6.5 and 5 s tried):
+    # the lowest joint error with the first and last frames within 1.5x the median; 20 s left the ends
+    # of the 120 s capture at 2.6x, one-sided windows following the drift too slowly there
+    drift_time_constant_s: float = 8.0
     kinect_max_gap_s: float | None = None
     weights: SmoothingWeights = SmoothingWeights()
     merge_weights: merging.MergeWeights = merging.MergeWeights()
@@ -288,7 +293,7 @@ def fuse(imu: Motion, fits, options: FuseOptions = FuseOptions(), *, skeleton: S
     local, trans = _transform_body(inertial_local, inertial_trans, offsets, fit.transform.rotation,
                                    fit.transform.translation, in_place=True)  # the sampled copy is ours
     drift_report = None
-    if options.drift and (grid[-1] - grid[0]) > 2 * options.drift_time_constant_s / 10:
+    if options.drift and (grid[-1] - grid[0]) > DRIFT_MIN_TAKE_S:
         # the drift is slow: DRIFT_RATE_HZ frames a second describe it as well as all of them
         every = max(1, int(round(fps / DRIFT_RATE_HZ)))
         moved = forward_kinematics(skeleton, local[::every], trans[::every]).positions[:, joints_used]
