@@ -50,6 +50,7 @@ EXAMPLES = {
                "  python cli.py dataset build --from motions:out/couch-layout --out out/features\n"
                "  python cli.py dataset build --from cmu --out out/cmu-features --split-seed 3\n"
                "  python cli.py dataset inspect out/features",
+    "model": "python cli.py model info out/train/posenet.safetensors\n  python cli.py model info",
     "demo": "python cli.py demo\n  python cli.py demo --out /tmp/demo.mcap",
 }
 
@@ -201,6 +202,16 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("dir", type=Path, metavar="DIR", help="a built OUT (manifest.json) or a dataset folder")
     q.add_argument("--png", type=Path, metavar="FILE.png", help="where the plot goes (default DIR/inspect.png)")
 
+    p = job("model", "The COUCH networks' checkpoints: what one holds.")
+    steps = p.add_subparsers(dest="model_command", metavar="STEP", required=True)
+    q = steps.add_parser("info", formatter_class=_formatter,
+                         help="a checkpoint's networks, layers, sizes, layout version and training as JSON",
+                         description="Print as JSON, per network of CKPT, its layers (name, in and out sizes, "
+                                     "activation), latent size, LSTM layers and hidden size, experts and parameter "
+                                     "count, and the feature layout version, training data, epochs and time. "
+                                     "Without CKPT: the shipped model (jobs.model.SHIPPED_MODEL).")
+    q.add_argument("ckpt", nargs="?", type=Path, metavar="CKPT", help="a checkpoint (default: the shipped model)")
+
     p = job("demo", "Replay every shipped device stream through its real transport, record them at once into a session, "
                     "inspect it; then fuse a simulated human-chair capture (out/demo-fusion) and score it against its truth.")
     p.add_argument("--out", type=Path, default=ROOT / "out" / "demo-session.mcap", help="where the session goes (default out/demo-session.mcap)")
@@ -210,7 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 # job name -> its module in jobs/ (imported when run, so that `--help` and light jobs load little)
 JOBS = {name: f"jobs.{name}" for name in ("devices", "decode", "record", "inspect", "calibrate", "convert",
-                                          "fuse", "replay", "dataset", "demo")}
+                                          "fuse", "replay", "dataset", "model", "demo")}
 
 
 def run_job(args: argparse.Namespace) -> int:

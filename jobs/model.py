@@ -1,0 +1,69 @@
+"""`model info [CKPT]`: what a COUCH checkpoint holds, as JSON.
+
+Why: a checkpoint's sizes, layout version and training data decide whether it can run on a
+dataset's features; printing them from the file itself (synth.checkpoint) answers that without
+reading code. Without CKPT the shipped model, SHIPPED_MODEL, is described; it does not exist until
+the networks are trained, and the job says so (exit 2).
+
+Per network: its layers (name, kind, in and out sizes, activation, dropout, parameters, experts),
+its parameter count and config, and the sizes that characterise it: ContactNet's latent size,
+ControlNet's LSTM layers and hidden size, PoseNet's experts. For the file: the format, storage
+dtype, feature layout version and fingerprint, the training data (provenance), epochs and time.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from core.errors import InputError
+from synth.checkpoint import FORMAT, Checkpoint, load_checkpoint
+from synth.networks import describe
+
+SHIPPED_MODEL = Path(__file__).resolve().parent.parent / "data" / "models" / "couch-default.safetensors"
+
+
+def _network_info(name: str, module) -> dict:
+    info = describe(module)
+    config = info["config"]
+    if name == "contactnet":
+        info["latent_size"] = config["latent_size"]
+    elif name == "controlnet":
+        info["lstm"] = {"layers": config["lstm_layers"], "hidden_size": config["lstm_hidden"]}
+    else:
+        info["experts"] = config["experts"]
+    return info
+
+
+def _training_info(ckpt: Checkpoint) -> dict | None:
+    t = ckpt.training
+    if t is None:
+        return None
+    return {"epoch": t.epoch, "epochs": t.epochs, "seed": t.seed, "elapsed_s": t.elapsed_s,
+            "last_losses": dict(t.loss_history[-1]) if t.loss_history else None,
+            "teacher_forcing": t.teacher_forcing}
+
+
+def model_info(path: Path) -> dict:
+    """The JSON-ready summary of the checkpoint at ``path``."""
+    ckpt = load_checkpoint(path)
+    networks = {name: _network_info(name, module) for name, module in ckpt.networks.items()}
+    return {
+        "checkpoint": str(path), "format": FORMAT, "dtype": ckpt.dtype, "phases": ckpt.config.phases,
+        "layout_version": ckpt.layout_version, "layout_fingerprint": ckpt.layout_fingerprint,
+        "parameters": sum(n["parameters"] for n in networks.values()),
+        "networks": networks,
+        "training_data": ckpt.provenance.to_dict() if ckpt.provenance is not None else None,
+        "training": _training_info(ckpt),
+        "resumable": bool(ckpt.metadata["optimisers"]) and ckpt.metadata["rng"] is not None,
+    }
+
+
+def run(args) -> int:
+    path = args.ckpt
+    if path is None:
+        if not SHIPPED_MODEL.exists():
+            raise InputError(f"there is no shipped model yet: {SHIPPED_MODEL} does not exist (it is written once "
+                             "the networks are trained); pass a checkpoint: cli.py model info CKPT")
+        path = SHIPPED_MODEL
+    print(json.dumps(model_info(path), indent=2))
+    return 0
