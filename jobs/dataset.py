@@ -23,13 +23,23 @@ build --from SOURCE --out OUT:
 - OUT/<name>.npz per sequence: the PoseNet input blocks J, T, G, E, I, C and the ControlNet input
   ``controlnet`` (float32, synth.layout's sizes), ``labels`` (T, 5) (synth.labels.LABELS), ``valid``,
   ``time``, the hands' contacts and targets the C block was built from, and for looking at it the
-  joints (T, 24, 3) and the chair mesh, all in the chair frame.
-- OUT/stats.npz: mean and std per input dimension of the PoseNet input (J..C end to end) and of the
-  ControlNet input, over the valid frames of the TRAIN split only (the test split must not leak into
-  the normalisation); a std below STD_FLOOR (a constant dimension) is set to 1, as the published
-  code does, so that normalising never divides by zero.
-- OUT/manifest.json: the sequences (frames, minutes, interaction, split, file), the feature sizes,
-  the layout's version and fingerprint (synth.layout), the source.
+  joints (T, 24, 3) and the chair mesh, all in the chair frame. Beside them the training targets
+  (synth.targets, from the same 30 fps Motion, chair and labels): ``posenet_output``,
+  ``gating_input`` and ``controlnet_output`` (T - 1 rows: row t pairs frame t with t + 1/30 s) with
+  ``pair_valid`` (T - 1,) (both frames valid), and the ContactNet pairs (one per seated segment, or
+  one for a take without one whose hands touch the chair):
+  ``contactnet_input`` (P, 2048), ``contactnet_output`` (P, 6), ``contactnet_mask`` (P, 2) (right,
+  left: the hand has a contact point).
+- OUT/stats.npz: mean and std per dimension of the PoseNet input (J..C end to end) and of the
+  ControlNet input over the valid frames, of the PoseNet output, gating input and ControlNet output
+  over the valid pairs, and of the ContactNet input and output over its pairs, all of the TRAIN split
+  only (the test split must not leak into the normalisation); a std below STD_FLOOR (a constant
+  dimension) is set to 1, as the published code does, so that normalising never divides by zero.
+  ``train_frames``, ``train_pairs`` and ``contactnet_train_pairs`` count what they came from; a train
+  split without a ContactNet pair gets mean 0, std 1 there (with its count 0, and a line on the log).
+- OUT/manifest.json: the sequences (frames, minutes, interaction, split, file, pairs, ContactNet
+  pairs), the feature and target sizes, the layout's version and fingerprint (synth.layout), the
+  source.
 ``--split-seed S`` draws a new split (a seeded shuffle, TEST_SHARE of the sequences, at least one,
 to test) instead of DIR's split.json; the cmu source always draws one (seed 0 by default).
 
@@ -65,6 +75,7 @@ from sim.chairs import SEAT_HEIGHT_RANGE_M, ChairParameters, chair_mesh
 from synth.chair import ChairMesh
 from synth.features import FeatureExtractor, FeatureSettings, character_roots
 from synth.layout import SERIES_FPS, couch_layouts
+from synth.targets import couch_targets
 
 MANIFEST_FORMAT = "couch-dataset-features-1"
 STD_FLOOR = 1e-6  # a std below this is a constant dimension: set to 1
@@ -281,35 +292,61 @@ def build_dataset(spec: str, out: Path, split_seed: int | None = None, phases: s
         raise UsageError(f"cannot create {out}: {error.strerror or error}") from None
     pose_stats = RunningStats(layouts.posenet_input.total)
     control_stats = RunningStats(layouts.controlnet_input.total)
+    target_layouts = {"posenet_output": layouts.posenet_output, "gating_input": layouts.gating_input,
+                      "controlnet_output": layouts.controlnet_output}
+    target_stats = {name: RunningStats(layout.total) for name, layout in target_layouts.items()}
+    contact_stats = {"contactnet_input": RunningStats(layouts.contactnet_input.total),
+                     "contactnet_output": RunningStats(layouts.contactnet_output.total)}
     rows = []
     for seq in sequences:
         chair = ChairMesh(seq.chair_vertices, seq.chair_triangles, name=f"{seq.name} chair")
-        f = FeatureExtractor(chair, settings).features(seq.motion, hand_contacts=seq.hand_contacts,
-                                                       hand_targets=seq.hand_targets)
+        extractor = FeatureExtractor(chair, settings)
+        f = extractor.features(seq.motion, hand_contacts=seq.hand_contacts, hand_targets=seq.hand_targets)
+        targets = couch_targets(extractor, seq.motion, f)
         posenet = f.posenet_input()
         if seq.name in split["train"]:
             pose_stats.add(posenet[f.valid])
             control_stats.add(f.controlnet[f.valid])
+            for name, stats in target_stats.items():
+                stats.add(getattr(targets, name)[targets.pair_valid])
+            for name, stats in contact_stats.items():
+                stats.add(getattr(targets, name))
         joints = seq.motion.joints if not f.resampled else seq.motion.resample(SERIES_FPS).joints
         with atomic_output(out / f"{seq.name}.npz", "wb") as handle:
             np.savez(handle, **{b: f.block(b) for b in layouts.posenet_input.names}, controlnet=f.controlnet,
                      labels=f.labels, valid=f.valid, time=f.time, hand_contacts=f.hand_contacts,
                      hand_targets=f.hand_targets, joints=joints.astype(np.float32),
                      chair_vertices=seq.chair_vertices, chair_triangles=seq.chair_triangles,
-                     interaction=np.array(seq.interaction))
+                     interaction=np.array(seq.interaction), **targets.arrays())
         rows.append({"name": seq.name, "file": f"{seq.name}.npz", "frames": f.frame_count,
-                     "valid_frames": int(f.valid.sum()), "minutes": round(f.frame_count / SERIES_FPS / 60, 4),
+                     "valid_frames": int(f.valid.sum()), "pairs": targets.pair_count,
+                     "valid_pairs": int(targets.pair_valid.sum()),
+                     "contactnet_pairs": len(targets.contactnet_mask),
+                     "minutes": round(f.frame_count / SERIES_FPS / 60, 4),
                      "interaction": seq.interaction, "split": "train" if seq.name in split["train"] else "test",
                      "meta": seq.meta})
         print(f"{seq.name}: {f.frame_count} frames, {seq.interaction}", file=log)
     pose_mean, pose_std = pose_stats.result()
     control_mean, control_std = control_stats.result()
+    extra_stats = {}
+    for name, stats in target_stats.items():
+        extra_stats[f"{name}_mean"], extra_stats[f"{name}_std"] = stats.result()
+    contact_count = contact_stats["contactnet_input"].count
+    if contact_count == 0:
+        print("no ContactNet pair (seated segment) in the train split: its statistics are mean 0, std 1", file=log)
+    for name, stats in contact_stats.items():
+        size = len(stats.mean)
+        extra_stats[f"{name}_mean"], extra_stats[f"{name}_std"] = stats.result() if contact_count else (
+            np.zeros(size, np.float32), np.ones(size, np.float32))
     with atomic_output(out / "stats.npz", "wb") as handle:
         np.savez(handle, posenet_input_mean=pose_mean, posenet_input_std=pose_std,
                  controlnet_input_mean=control_mean, controlnet_input_std=control_std,
-                 train_frames=np.array(pose_stats.count))
+                 train_frames=np.array(pose_stats.count), train_pairs=np.array(target_stats["posenet_output"].count),
+                 contactnet_train_pairs=np.array(contact_count), **extra_stats)
     sizes = {b: layouts.posenet_input.size(b) for b in layouts.posenet_input.names}
     sizes.update(posenet_input=layouts.posenet_input.total, controlnet=layouts.controlnet_input.total, labels=5)
+    sizes.update({name: layout.total for name, layout in target_layouts.items()})
+    sizes.update(contactnet_input=layouts.contactnet_input.total, contactnet_output=layouts.contactnet_output.total)
     manifest = {"format": MANIFEST_FORMAT, "source": source, "fps": SERIES_FPS, "phases": phases,
                 "layout_version": layouts.version, "layout_fingerprint": layouts.fingerprint(),
                 "sizes": sizes, "split": split, "not_in_split": unsplit, "stats": "stats.npz",

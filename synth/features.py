@@ -266,14 +266,14 @@ def key_frames(frames: int) -> np.ndarray:
     return np.clip(np.arange(frames)[:, None] + np.asarray(KEY_FRAME_OFFSETS), 0, frames - 1)
 
 
-def _to_root(points: np.ndarray, position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+def to_root_frame(points: np.ndarray, position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     """(T, ..., 3) scene points -> the same in each frame's root frame: R_t^T (p - root_t)."""
     t = len(position)
     rel = (points - position.reshape((t,) + (1,) * (points.ndim - 2) + (3,))).reshape(t, -1, 3)
     return np.matmul(rel, rotation).reshape(points.shape)  # the row vector d times R = (R^T d)^T
 
 
-def _dir_to_root(directions: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+def directions_to_root_frame(directions: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     """(T, ..., 3) scene directions -> each frame's root frame: R_t^T d."""
     t = len(rotation)
     return np.matmul(directions.reshape(t, -1, 3), rotation).reshape(directions.shape)
@@ -459,24 +459,24 @@ class FeatureExtractor:
         # J: the body joints and their axes in the current root frame
         global_rot = forward_kinematics(Skeleton(np.zeros((JOINT_COUNT, 3))), m.smpl_poses).rotations[:, :nj]
         velocity = np.gradient(joints[:, :nj], 1.0 / fps, axis=0)  # central inside, one-sided at the ends
-        position_root = _to_root(joints[:, :nj], root, rot)
+        position_root = to_root_frame(joints[:, :nj], root, rot)
         j_values = {
             "J.position": position_root,
-            "J.forward": _dir_to_root(np.ascontiguousarray(global_rot[..., BODY_FORWARD_COLUMN]), rot),
-            "J.up": _dir_to_root(np.ascontiguousarray(global_rot[..., BODY_UP_COLUMN]), rot),
-            "J.velocity": _dir_to_root(velocity, rot),
+            "J.forward": directions_to_root_frame(np.ascontiguousarray(global_rot[..., BODY_FORWARD_COLUMN]), rot),
+            "J.up": directions_to_root_frame(np.ascontiguousarray(global_rot[..., BODY_UP_COLUMN]), rot),
+            "J.velocity": directions_to_root_frame(velocity, rot),
         }
 
         # T: the root over the keys, and the styles
         seated = flags[:, LABELS.index("pelvis")].astype(bool)
         style = styles(seated, ground_speed(root, fps), self.settings.walk_speed_m_s)
-        traj_pos = _to_root(root[keys], root, rot)[..., :2]  # (T, 13, 2)
-        traj_dir = _dir_to_root(forward[keys], rot)[..., :2]
+        traj_pos = to_root_frame(root[keys], root, rot)[..., :2]  # (T, 13, 2)
+        traj_dir = directions_to_root_frame(forward[keys], rot)[..., :2]
         t_values = {"T.position": traj_pos, "T.direction": traj_dir, "T.styles": style[keys]}
 
         # G: the goal over the keys
         goal_pos, goal_dir, goal_act = goals(self.chair, seated, style, root, forward)
-        g_values = {"G.position": _to_root(goal_pos[keys], root, rot), "G.direction": _dir_to_root(goal_dir[keys], rot),
+        g_values = {"G.position": to_root_frame(goal_pos[keys], root, rot), "G.direction": directions_to_root_frame(goal_dir[keys], rot),
                     "G.actions": goal_act[keys]}
 
         # C: the hands relative to their current targets, then the local phases
@@ -486,7 +486,7 @@ class FeatureExtractor:
         relative = np.empty((t, 2, KEY_COUNT, 3))
         for h in range(2):
             # (hand at the key - current target) in the current root frame: R_t^T (p_k - g_t)
-            rel = _to_root(hands[keys, h], target_scene[:, h], rot)
+            rel = to_root_frame(hands[keys, h], target_scene[:, h], rot)
             relative[:, h] = np.where(has_target[:, h, None, None], rel, 0.0)
         phases = self._phases(contacts, seated)  # (T, 2, W)
         key_phases = phases[keys]  # (T, 13, 2, W)
