@@ -34,6 +34,7 @@ bench: system $(STAMP)
 	$(VPY) benchmarks/fusion.py
 	$(VPY) benchmarks/sync.py
 	$(VPY) benchmarks/features.py
+	$(VPY) benchmarks/train.py
 	$(VPY) benchmarks/record.py --duration 30
 
 # Regenerates the shipped recorded streams in data/streams from the project's own simulated body motion.

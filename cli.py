@@ -50,6 +50,12 @@ EXAMPLES = {
                "  python cli.py dataset build --from motions:out/couch-layout --out out/features\n"
                "  python cli.py dataset build --from cmu --out out/cmu-features --split-seed 3\n"
                "  python cli.py dataset inspect out/features",
+    "train": "python cli.py train posenet --data out/features --out out/train/posenet.safetensors\n"
+             "  python cli.py train controlnet --data out/features --out out/train/controlnet.safetensors --epochs 20 "
+             "--seed 3\n"
+             "  python cli.py train contactnet --data out/features --out /tmp/contactnet.safetensors --small --epochs 2\n"
+             "  python cli.py train posenet --data out/features --out out/train/posenet.safetensors "
+             "--resume out/train/posenet.safetensors",
     "model": "python cli.py model info out/train/posenet.safetensors\n  python cli.py model info",
     "demo": "python cli.py demo\n  python cli.py demo --out /tmp/demo.mcap",
 }
@@ -202,6 +208,26 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("dir", type=Path, metavar="DIR", help="a built OUT (manifest.json) or a dataset folder")
     q.add_argument("--png", type=Path, metavar="FILE.png", help="where the plot goes (default DIR/inspect.png)")
 
+    p = job("train", "Train one COUCH network on a built features folder (`dataset build`): Adam with the paper's "
+                     "rates and schedules, a checkpoint after every epoch, a JSON log and a loss curve beside it.")
+    p.add_argument("network", choices=("contactnet", "controlnet", "posenet"), help="the network to train")
+    p.add_argument("--data", required=True, type=Path, metavar="DIR", help="a folder built by `dataset build`")
+    p.add_argument("--out", required=True, type=Path, metavar="CKPT",
+                   help="the checkpoint (.safetensors), rewritten after every epoch; CKPT's name with .log.json "
+                        "and .loss.png beside it")
+    p.add_argument("--epochs", type=int, metavar="N", help="epochs to train (default 150, the paper's)")
+    p.add_argument("--device", choices=("cpu", "cuda"), help="default: cuda when torch sees one, else cpu")
+    p.add_argument("--resume", type=Path, metavar="CKPT",
+                   help="continue the run that wrote CKPT (its config, settings and seed; on CPU bit for bit)")
+    p.add_argument("--seed", type=int, metavar="S", help="initial weights, shuffling, dropout and sampling (default 0)")
+    p.add_argument("--preset", choices=("paper", "published-code"),
+                   help="the network sizes: the paper's (default) or the published code's (with its ramp phases)")
+    p.add_argument("--phases", choices=("starke", "ramp"), help="override the preset's local phases (must match DIR)")
+    p.add_argument("--small", action="store_true",
+                   help="a tiny network (layers a few units wide) for smoke runs in seconds: not a model to use")
+    p.add_argument("--stop-after", type=int, metavar="N", help="stop after N epochs of this call (resumable)")
+    p.add_argument("--threads", type=int, metavar="N", help="torch CPU threads (default torch's: the cores)")
+
     p = job("model", "The COUCH networks' checkpoints: what one holds.")
     steps = p.add_subparsers(dest="model_command", metavar="STEP", required=True)
     q = steps.add_parser("info", formatter_class=_formatter,
@@ -221,7 +247,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 # job name -> its module in jobs/ (imported when run, so that `--help` and light jobs load little)
 JOBS = {name: f"jobs.{name}" for name in ("devices", "decode", "record", "inspect", "calibrate", "convert",
-                                          "fuse", "replay", "dataset", "model", "demo")}
+                                          "fuse", "replay", "dataset", "train", "model",
+                                          "demo")}
 
 
 def run_job(args: argparse.Namespace) -> int:

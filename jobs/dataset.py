@@ -74,10 +74,9 @@ from ingest.dataset_files import (
 from sim.chairs import SEAT_HEIGHT_RANGE_M, ChairParameters, chair_mesh
 from synth.chair import ChairMesh
 from synth.features import FeatureExtractor, FeatureSettings, character_roots
-from synth.layout import SERIES_FPS, couch_layouts
+from synth.layout import DATASET_MANIFEST_FORMAT, SERIES_FPS, couch_layouts
 from synth.targets import couch_targets
 
-MANIFEST_FORMAT = "couch-dataset-features-1"
 STD_FLOOR = 1e-6  # a std below this is a constant dimension: set to 1
 TEST_SHARE = 0.2  # of a drawn split
 CMU_DIR = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "real" / "cmu"
@@ -347,7 +346,7 @@ def build_dataset(spec: str, out: Path, split_seed: int | None = None, phases: s
     sizes.update(posenet_input=layouts.posenet_input.total, controlnet=layouts.controlnet_input.total, labels=5)
     sizes.update({name: layout.total for name, layout in target_layouts.items()})
     sizes.update(contactnet_input=layouts.contactnet_input.total, contactnet_output=layouts.contactnet_output.total)
-    manifest = {"format": MANIFEST_FORMAT, "source": source, "fps": SERIES_FPS, "phases": phases,
+    manifest = {"format": DATASET_MANIFEST_FORMAT, "source": source, "fps": SERIES_FPS, "phases": phases,
                 "layout_version": layouts.version, "layout_fingerprint": layouts.fingerprint(),
                 "sizes": sizes, "split": split, "not_in_split": unsplit, "stats": "stats.npz",
                 "stats_train_frames": pose_stats.count, "sequences": rows}
@@ -402,8 +401,8 @@ def inspect_dataset(root: Path, png: Path | None = None) -> dict:
             manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
             raise InputError(f"{manifest_path}: not readable JSON ({error})") from None
-        if not isinstance(manifest, dict) or manifest.get("format") != MANIFEST_FORMAT:
-            raise InputError(f"{manifest_path}: not a {MANIFEST_FORMAT} manifest")
+        if not isinstance(manifest, dict) or manifest.get("format") != DATASET_MANIFEST_FORMAT:
+            raise InputError(f"{manifest_path}: not a {DATASET_MANIFEST_FORMAT} manifest")
         kind, sizes = "features", manifest["sizes"]
         extra = {"layout_version": manifest["layout_version"], "source": manifest["source"]}
         for r in manifest["sequences"]:

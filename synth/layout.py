@@ -54,6 +54,8 @@ from core.errors import UsageError
 from synth.phases import DEFAULT_PHASE_METHOD, PHASE_METHODS, PHASE_WIDTHS
 
 LAYOUT_VERSION = 1
+# The manifest of a built features folder (`dataset build` writes it, the trainer reads it).
+DATASET_MANIFEST_FORMAT = "couch-dataset-features-1"
 
 # ---- the time window (couch.md: 13 keys over 1 s past and 1 s future) --------------------------
 SERIES_FPS = 30  # the models run at 30 fps (the mocap is 60 fps)

@@ -1,0 +1,170 @@
+"""`train contactnet|controlnet|posenet --data DIR --out CKPT`: train one COUCH network on a built
+features folder (`cli.py dataset build`), as synth.training does it.
+
+Why a job: the epoch loop, datasets and checkpoints are synth.training's; this module adds what a
+person watching a run needs: a progress bar on stderr (tqdm: epoch, losses, ETA), after every epoch
+the JSON log beside the checkpoint (CKPT's name with ``.log.json``: per epoch the train and
+validation losses, lr, teacher-forcing probability and seconds), at the end the loss curve
+(``.loss.png``) and a JSON summary on stdout (epochs, final losses, seconds, samples/s, paths).
+
+``--small`` trains synth.training.small_config (every layer a few units wide: a smoke run in
+seconds, not a model); ``--preset published-code`` the published code's sizes and its ramp phases;
+``--phases`` overrides the preset's (it must match the features'). ``--resume CKPT`` continues the
+run that wrote CKPT with its own config, settings and seed (so those options are refused with it);
+``--stop-after N`` ends this call after N epochs, leaving a resumable checkpoint.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from core.errors import UsageError
+from core.files import atomic_output
+from synth.networks import CouchConfig
+from synth.training import TrainingRun, TrainSettings, small_config, train_network
+
+
+def log_path(ckpt: Path) -> Path:
+    return ckpt.with_name(ckpt.stem + ".log.json")
+
+
+def plot_path(ckpt: Path) -> Path:
+    return ckpt.with_name(ckpt.stem + ".loss.png")
+
+
+def _config(args) -> CouchConfig | None:
+    if args.resume is not None:
+        given = [f"--{n.replace('_', '-')}" for n in ("epochs", "small", "preset", "phases", "seed")
+                 if getattr(args, n) not in (None, False)]
+        if given:
+            raise UsageError(f"--resume continues the run with its own config and settings: drop {', '.join(given)}")
+        return None
+    config = CouchConfig.published_code() if args.preset == "published-code" else CouchConfig.paper()
+    if args.small:
+        config = small_config(config.phases)
+    return replace(config, phases=args.phases) if args.phases else config
+
+
+def epoch_log(run_info: dict, history) -> dict:
+    """The JSON log: the run's description and one entry per epoch done."""
+    return {**run_info, "epochs": [{"epoch": i + 1, **record} for i, record in enumerate(history)]}
+
+
+def write_log(path: Path, data: dict) -> None:
+    with atomic_output(path) as handle:
+        json.dump(data, handle, indent=2)
+        handle.write("\n")
+
+
+def write_loss_plot(path: Path, history, title: str) -> None:
+    """Train and validation loss per epoch (log scale where positive) and, below, the learning rate
+    and the teacher-forcing probability."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    epochs = list(range(1, len(history) + 1))
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 6), sharex=True, gridspec_kw={"height_ratios": (2, 1)})
+    for key, style in (("train_loss", "-o"), ("val_loss", "-s")):
+        values = [r.get(key, float("nan")) for r in history]
+        top.plot(epochs, values, style, ms=3, label=key.replace("_", " "))
+    if all(r.get(k, 1.0) > 0 for r in history for k in ("train_loss", "val_loss")):
+        top.set_yscale("log")
+    top.set_ylabel("loss (normalised features)")
+    top.set_title(title, fontsize=10)
+    top.legend(fontsize=8)
+    bottom.plot(epochs, [r["lr"] for r in history], "-", color="C2", label="learning rate")
+    bottom.set_ylabel("learning rate")
+    bottom.set_xlabel("epoch")
+    if any("teacher_forcing" in r for r in history):
+        twin = bottom.twinx()
+        twin.plot(epochs, [r.get("teacher_forcing", float("nan")) for r in history], "--", color="C3")
+        twin.set_ylabel("teacher forcing", color="C3")
+        twin.set_ylim(-0.05, 1.05)
+    fig.tight_layout()
+    with atomic_output(path, "wb") as handle:
+        fig.savefig(handle, format="png", dpi=90)
+    plt.close(fig)
+
+
+class _Progress:
+    """A tqdm bar over the batches of this call's epochs, on stderr, with the latest losses."""
+
+    def __init__(self, network: str) -> None:
+        self.network, self.bar, self.postfix, self.last = network, None, {}, 0
+
+    def start(self, first: int, last: int, batches: int) -> None:
+        from tqdm import tqdm
+
+        self.last = last
+        self.bar = tqdm(total=(last - first) * batches, desc=self.network, unit="batch", file=sys.stderr,
+                        dynamic_ncols=True, disable=None)
+        self.postfix = {"epoch": f"{first + 1}/{last}"}
+
+    def step(self, losses: dict[str, float]) -> None:
+        self.postfix["loss"] = f"{losses['loss']:.4g}"
+        self.bar.set_postfix(self.postfix, refresh=False)
+        self.bar.update(1)
+
+    def epoch(self, epoch: int, record: dict, last: int) -> None:
+        self.postfix["epoch"] = f"{min(epoch + 2, last)}/{last}"
+        if "val_loss" in record:
+            self.postfix["val"] = f"{record['val_loss']:.4g}"
+        self.bar.set_postfix(self.postfix)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def summary(run: TrainingRun, log: Path, plot: Path) -> dict:
+    last = run.history[-1] if run.history else {}
+    return {"network": run.network, "checkpoint": str(run.checkpoint), "log": str(log), "plot": str(plot),
+            "epochs": len(run.history), "epochs_planned": run.settings.epochs, "epochs_this_run": run.epochs_run,
+            "finished": run.finished, "final_train_loss": last.get("train_loss"),
+            "final_val_loss": last.get("val_loss"), "seconds": round(run.seconds, 3),
+            "samples_per_s": round(run.samples_per_s, 1), "train_samples": run.train_samples,
+            "test_samples": run.test_samples, "device": run.device, "seed": run.seed}
+
+
+def run(args) -> int:
+    config = _config(args)
+    if args.threads is not None:
+        if args.threads < 1:
+            raise UsageError(f"--threads must be at least 1, not {args.threads}")
+        torch.set_num_threads(args.threads)
+    settings = None
+    if args.resume is None:
+        settings = TrainSettings.paper(args.network)
+        if args.epochs is not None:
+            settings = replace(settings, epochs=args.epochs)
+    out = Path(args.out)
+    log, plot = log_path(out), plot_path(out)
+    progress = _Progress(args.network)
+    info = {"network": args.network, "checkpoint": str(out), "data": str(args.data), "resumed_from":
+            str(args.resume) if args.resume is not None else None}
+
+    def on_epoch(epoch: int, history, run_settings: TrainSettings) -> None:
+        progress.epoch(epoch, history[-1], progress.last)
+        write_log(log, epoch_log({**info, "settings": run_settings.to_dict(), "finished": False}, history))
+
+    try:
+        result = train_network(args.data, out, args.network, config=config, settings=settings, resume=args.resume,
+                               seed=args.seed if args.seed is not None else 0, device=args.device,
+                               stop_after=args.stop_after, on_step=progress.step, on_epoch=on_epoch,
+                               on_start=progress.start)
+    finally:
+        progress.close()
+    info.update(device=result.device, seed=result.seed, settings=result.settings.to_dict(),
+                phases=result.config.phases, config=getattr(result.config, result.network).to_dict(),
+                finished=result.finished)
+    write_log(log, epoch_log(info, result.history))
+    write_loss_plot(plot, result.history, f"{result.network}: {len(result.history)} of {result.settings.epochs} "
+                                          f"epochs, batch {result.settings.batch_size}")
+    print(json.dumps(summary(result, log, plot)))
+    return 0

@@ -1,0 +1,225 @@
+"""Training the COUCH networks (synth.training) and `cli.py train` (jobs.train)."""
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+import cli
+from core.errors import InputError
+from synth.checkpoint import load_checkpoint
+from synth.networks import ContactNet, ControlNet, PoseNet, teacher_forcing_probability, with_dropout
+from synth.training import (
+    Batches,
+    TrainSettings,
+    batch_losses,
+    contactnet_losses,
+    load_samples,
+    open_features,
+    set_normalisation,
+    small_config,
+    train_network,
+    train_step,
+    window_starts,
+)
+
+NETWORKS = ("contactnet", "controlnet", "posenet")
+SMALL = small_config("starke")
+CLASSES = {"contactnet": ContactNet, "controlnet": ControlNet, "posenet": PoseNet}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    # the test machine's two cores are shared: torch's thread pool spin-waits on a busy core and
+    # turns a millisecond step into half a second
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def features(tmp_path_factory):
+    """Three procedural sequences (no contact and both hands to train, the right hand to test)."""
+    root = tmp_path_factory.mktemp("training")
+    assert cli.main(["dataset", "make", "--out", str(root / "seq"), "--sequences", "3", "--seed", "0"]) == 0
+    assert cli.main(["dataset", "build", "--from", f"motions:{root / 'seq'}", "--out", str(root / "features")]) == 0
+    return root / "features"
+
+
+def _model(network: str, folder, config=SMALL, seed: int = 0):
+    torch.manual_seed(seed)
+    model = CLASSES[network](getattr(config, network), config.layouts())
+    set_normalisation(model, folder.stats)
+    return model
+
+
+def _fixed_loss(model, batch) -> float:
+    """The batch's loss in eval mode with fixed draws (the ContactNet's noise), so two calls compare."""
+    model.eval()
+    with torch.no_grad():
+        losses = batch_losses(model, batch, teacher_forcing=1.0, noise_generator=torch.Generator().manual_seed(5))
+    return float(losses["loss"])
+
+
+# ---- the datasets ----------------------------------------------------------------------------------
+def test_window_starts_tile_each_run_of_valid_pairs_at_the_stride():
+    valid = np.array([True] * 7 + [False] + [True] * 5 + [False, True, True])
+    assert window_starts(valid, 3, 2).tolist() == [0, 2, 4, 8, 10]
+    assert window_starts(valid, 3, 3).tolist() == [0, 3, 8]
+    assert window_starts(valid, 8, 1).tolist() == []
+
+
+def test_samples_hold_the_valid_pairs_and_windows_of_the_split(features):
+    folder = open_features(features, SMALL)
+    manifest = json.loads((features / "manifest.json").read_text())
+    train = [r for r in manifest["sequences"] if r["split"] == "train"]
+    pose = load_samples(folder, "posenet", "train", SMALL, TrainSettings.paper("posenet"))
+    assert len(pose) == sum(r["valid_pairs"] for r in train)
+    assert pose.tensors["x"].shape[1] == SMALL.layouts().posenet_input.total
+    # the PoseNet input of a pair is the frame's J..C blocks end to end, its target the stored output
+    first = np.load(features / train[0]["file"])
+    assert torch.equal(pose.tensors["x"][0, :264], torch.from_numpy(first["J"][0]))
+    assert torch.equal(pose.tensors["y"][0], torch.from_numpy(first["posenet_output"][0]))
+    control = load_samples(folder, "controlnet", "train", SMALL, TrainSettings.paper("controlnet"))
+    assert control.tensors["x"].shape[1:] == (60, SMALL.layouts().controlnet_input.total)
+    assert torch.equal(control.tensors["x"][1, 0], torch.from_numpy(first["controlnet"][60]))
+    assert torch.equal(control.tensors["y"][1, 59], torch.from_numpy(first["controlnet_output"][119]))
+    contact = load_samples(folder, "contactnet", "test", SMALL, TrainSettings.paper("contactnet"))
+    test = [r for r in manifest["sequences"] if r["split"] == "test"]
+    assert len(contact) == sum(r["contactnet_pairs"] for r in test) >= 1
+    # the right-hand take: its right hand has a contact point, its left none
+    assert contact.tensors["mask"][0].tolist() == [1, 1, 1, 0, 0, 0]
+    # a seated segment without a hand contact (the no-contact take's) teaches the masked loss nothing
+    masks = [np.load(features / r["file"])["contactnet_mask"] for r in train]
+    assert sum(len(m) for m in masks) > sum(int(m.any(axis=1).sum()) for m in masks)
+    train_contact = load_samples(folder, "contactnet", "train", SMALL, TrainSettings.paper("contactnet"))
+    assert len(train_contact) == sum(int(m.any(axis=1).sum()) for m in masks) >= 1
+
+
+def test_another_layout_version_or_fingerprint_or_phases_are_refused(features, tmp_path, capsys):
+    manifest = json.loads((features / "manifest.json").read_text())
+    for key, value in (("layout_version", "couch-layout-0-starke"), ("layout_fingerprint", "0" * 64)):
+        bad = tmp_path / key
+        bad.mkdir()
+        shutil.copy(features / "stats.npz", bad / "stats.npz")
+        (bad / "manifest.json").write_text(json.dumps({**manifest, key: value}))
+        code = cli.main(["train", "posenet", "--data", str(bad), "--out", str(tmp_path / "x.safetensors"), "--small"])
+        err = capsys.readouterr().err
+        assert code == 2 and "manifest.json" in err and "dataset build" in err, err
+    with pytest.raises(InputError, match="'starke' local phases.*'ramp'"):
+        open_features(features, replace(SMALL, phases="ramp"))
+    assert not (tmp_path / "x.safetensors").exists()
+
+
+def test_a_sequence_missing_its_targets_is_refused_naming_the_file(features, tmp_path):
+    manifest = json.loads((features / "manifest.json").read_text())
+    shutil.copy(features / "stats.npz", tmp_path / "stats.npz")
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
+    for row in manifest["sequences"]:
+        np.savez(tmp_path / row["file"], controlnet=np.zeros((3, 136), np.float32))
+    with pytest.raises(InputError, match=r"\.npz: lacks the arrays controlnet_output, pair_valid"):
+        train_network(tmp_path, tmp_path / "c.safetensors", "controlnet", config=SMALL)
+
+
+# ---- losses and steps ------------------------------------------------------------------------------
+@pytest.mark.parametrize("network", NETWORKS)
+def test_one_training_step_lowers_the_loss_of_each_network(features, network):
+    folder = open_features(features, SMALL)
+    config = with_dropout(SMALL, 0.0)
+    model = _model(network, folder, config)
+    settings = TrainSettings.paper(network)
+    samples = load_samples(folder, network, "train", config, settings)
+    batch = next(iter(Batches(samples, 8)))
+    optimiser = torch.optim.Adam(model.parameters(), lr=settings.lr)
+    before = _fixed_loss(model, batch)
+    train_step(model, batch, optimiser, teacher_forcing=1.0)
+    after = _fixed_loss(model, batch)
+    assert after < before, (before, after)
+
+
+def test_the_contactnet_reconstruction_counts_only_the_hands_with_a_contact(features):
+    folder = open_features(features, SMALL)
+    model = _model("contactnet", folder).eval()
+    samples = load_samples(folder, "contactnet", "train", SMALL, TrainSettings.paper("contactnet"))
+    batch = samples.take(torch.arange(len(samples)))
+    noise = torch.zeros(len(samples), SMALL.contactnet.latent_size)
+    out = model(model.normalise_input(batch["x"]), model.normalise_output(batch["y"]), noise=noise)
+    error = (out.reconstruction - model.normalise_output(batch["y"])).pow(2)
+    right_only = {**batch, "mask": torch.tensor([[1.0, 1, 1, 0, 0, 0]]).expand(len(samples), 6)}
+    assert torch.allclose(contactnet_losses(model, right_only, noise=noise)["reconstruction"],
+                          error[:, :3].sum(dim=-1).mean())
+    nothing = {**batch, "mask": torch.zeros(len(samples), 6)}
+    assert float(contactnet_losses(model, nothing, noise=noise)["reconstruction"].detach()) == 0.0
+
+
+# ---- runs ------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("network", NETWORKS)
+def test_one_cli_epoch_writes_the_checkpoint_log_and_plot_and_model_info_reads_it(features, tmp_path, capsys,
+                                                                                  network):
+    out = tmp_path / f"{network}.safetensors"
+    code = cli.main(["train", network, "--data", str(features), "--out", str(out), "--epochs", "1", "--small",
+                     "--device", "cpu", "--seed", "4"])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    summary = json.loads(captured.out.strip().splitlines()[-1])
+    assert summary["epochs"] == 1 and summary["finished"] and summary["checkpoint"] == str(out)
+    assert summary["samples_per_s"] > 0 and np.isfinite(summary["final_train_loss"])
+    assert np.isfinite(summary["final_val_loss"])
+    log = json.loads((tmp_path / f"{network}.log.json").read_text())
+    assert [e["epoch"] for e in log["epochs"]] == [1] and log["settings"]["lr"] == TrainSettings.paper(network).lr
+    assert (tmp_path / f"{network}.loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    ckpt = load_checkpoint(out)
+    assert list(ckpt.networks) == [network] and ckpt.training.epoch == 1 and ckpt.provenance.train_sequences == 2
+    stats = np.load(features / "stats.npz")
+    key = {"contactnet": "contactnet_input", "controlnet": "controlnet_input", "posenet": "posenet_input"}[network]
+    assert torch.equal(ckpt.networks[network].input_std, torch.from_numpy(stats[f"{key}_std"]))
+    assert cli.main(["model", "info", str(out)]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert list(info["networks"]) == [network] and info["resumable"] and info["training"]["epoch"] == 1
+
+
+@pytest.mark.parametrize("network", NETWORKS)
+def test_resuming_after_epoch_one_of_two_equals_two_epochs_straight_bit_for_bit(features, tmp_path, capsys,
+                                                                                 network):
+    common = ["train", network, "--data", str(features), "--device", "cpu"]
+    straight, half, resumed = (tmp_path / f"{n}.safetensors" for n in ("straight", "half", "resumed"))
+    assert cli.main([*common, "--out", str(straight), "--epochs", "2", "--small", "--seed", "9"]) == 0
+    assert cli.main([*common, "--out", str(half), "--epochs", "2", "--small", "--seed", "9", "--stop-after", "1"]) == 0
+    assert load_checkpoint(half).training.epoch == 1
+    torch.manual_seed(12345)  # as a new process would have it: the run's RNG state must come from the checkpoint
+    assert cli.main([*common, "--out", str(resumed), "--resume", str(half)]) == 0
+    capsys.readouterr()
+    a, b = load_checkpoint(straight), load_checkpoint(resumed)
+    assert a.training.epoch == b.training.epoch == 2
+    for key, value in a.networks[network].state_dict().items():
+        assert torch.equal(value, b.networks[network].state_dict()[key]), key
+    losses = [{k: v for k, v in e.items() if k != "seconds"} for e in a.training.loss_history]
+    assert losses == [{k: v for k, v in e.items() if k != "seconds"} for e in b.training.loss_history]
+    # and not trivially: the first epoch changed the weights, the second changed them again
+    assert not torch.equal(load_checkpoint(half).networks[network].state_dict()[key], value)
+
+
+def test_resume_refuses_options_that_would_change_the_run(tmp_path, capsys):
+    code = cli.main(["train", "posenet", "--data", str(tmp_path), "--out", str(tmp_path / "o.safetensors"),
+                     "--resume", str(tmp_path / "r.safetensors"), "--epochs", "5"])
+    assert code == 2 and "--epochs" in capsys.readouterr().err
+
+
+def test_the_teacher_forcing_logged_per_epoch_follows_the_schedule_and_the_feedback_switches(features, tmp_path):
+    config = replace(SMALL, controlnet=replace(SMALL.controlnet, sampling_start_epoch=1, sampling_end_epoch=3))
+    run = train_network(features, tmp_path / "c.safetensors", "controlnet", config=config, device="cpu",
+                        settings=TrainSettings("controlnet", epochs=4, lr=1e-3, final_lr=5e-6))
+    forcing = [e["teacher_forcing"] for e in run.history]
+    assert forcing == [teacher_forcing_probability(e, config.controlnet) for e in range(4)] == [1.0, 1.0, 0.5, 0.0]
+    fed_back = [e["train_fed_back"] for e in run.history]
+    # every frame but a window's first can be fed back: 59 of 60 with teacher forcing 0
+    assert fed_back[0] == fed_back[1] == 0.0 and fed_back[3] == pytest.approx(59 / 60)
+    assert 0.3 < fed_back[2] < 0.7
+    assert load_checkpoint(run.checkpoint).training.teacher_forcing == teacher_forcing_probability(4, config.controlnet)
+    lrs = [e["lr"] for e in run.history]
+    assert lrs[0] == 1e-3 and lrs == sorted(lrs, reverse=True) and lrs[-1] > 5e-6
