@@ -21,14 +21,23 @@ from synth.contact import CAPSULES, capsule_penetration
 from synth.labels import interaction_labels
 
 SEEDS = range(6)
-TRUNK_AND_LEGS = [i for i, (a, b, _) in enumerate(CAPSULES)
-                  if not any(k in a for k in ("collar", "shoulder", "elbow", "wrist"))]
 HAND_JOINTS = [JOINT_INDEX["right_hand"], JOINT_INDEX["left_hand"]]
+THIGHS = [(JOINT_INDEX["right_hip"], JOINT_INDEX["right_knee"]), (JOINT_INDEX["left_hip"], JOINT_INDEX["left_knee"])]
 
 
 @pytest.fixture(scope="module")
 def generated():
     return {(k, s): generate_interaction(k, s) for k in INTERACTION_TYPES for s in SEEDS}
+
+
+@pytest.fixture(scope="module")
+def labelled(generated):
+    return {key: interaction_labels(it.motion, ChairMesh(*chair_mesh(it.chair))) for key, it in generated.items()}
+
+
+def _after(flags: np.ndarray, frames: int) -> np.ndarray:
+    """flags, and the ``frames`` frames after each flagged one."""
+    return np.convolve(flags, np.ones(frames + 1), mode="full")[: len(flags)] > 0
 
 
 @pytest.mark.parametrize("kind", INTERACTION_TYPES)
@@ -39,18 +48,74 @@ def test_project_checks(generated, kind):
         assert m.mocap_framerate == 30.0 and np.allclose(np.diff(m.time), 1 / 30)
         assert m.contact_source == "simulation truth" and m.foot_contacts.any(axis=1).all()
         assert foot_skating_cm(m.joints, m.foot_contacts) <= 1.0
-        pen = capsule_penetration(ChairMesh(*chair_mesh(it.chair)), m.joints)
-        assert pen.per_capsule_m[:, TRUNK_AND_LEGS].max() <= 0.02, (kind, seed)
         err = np.linalg.norm(m.joints[:, HAND_JOINTS] - it.hand_targets, axis=-1)
         assert np.all(err[it.hand_contacts] <= 0.02), (kind, seed)
-        assert np.isnan(it.hand_targets[~it.hand_contacts]).all()
-        assert np.isfinite(it.hand_targets[it.hand_contacts]).all()
         fk = forward_kinematics(skeleton_from_height(1.75), m.poses, m.trans).positions
         assert np.abs(fk - m.joints).max() < 1e-9
 
 
 @pytest.mark.parametrize("kind", INTERACTION_TYPES)
-def test_contacts_by_type(generated, kind):
+def test_no_capsule_of_the_whole_body_goes_deeper_than_2_cm_into_the_chair(generated, kind):
+    for seed in SEEDS:
+        it = generated[kind, seed]
+        pen = capsule_penetration(ChairMesh(*chair_mesh(it.chair)), it.motion.joints).per_capsule_m
+        assert pen.shape[1] == len(CAPSULES)
+        worst = int(np.argmax(pen.max(axis=0)))
+        assert pen.max() <= 0.02, (kind, seed, CAPSULES[worst][:2], float(pen.max()))
+
+
+def _runs(flags: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) of each run of True."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], flags.astype(int), [0]])))
+    return list(zip(edges[::2], edges[1::2]))
+
+
+@pytest.mark.parametrize("kind", INTERACTION_TYPES)
+def test_hand_targets_hold_the_coming_contact_from_the_start_of_the_reach_and_are_nan_after_it(generated, kind):
+    for seed in SEEDS:
+        it = generated[kind, seed]
+        for k in range(2):
+            contact, target = it.hand_contacts[:, k], it.hand_targets[:, k]
+            finite = np.isfinite(target).all(axis=1)
+            assert np.array_equal(finite, np.isfinite(target).any(axis=1))  # a point or NaN, never partly
+            assert finite[contact].all(), (kind, seed, k)
+            spans, holds = _runs(finite), _runs(contact)
+            assert len(spans) == len(holds), (kind, seed, k)  # each reach ends in exactly one contact
+            for (a, b), (c, d) in zip(spans, holds):
+                # the target span is the reach (no contact yet, at least half a second) then the contact, and
+                # ends with it: the frame after the contact has no target
+                assert a <= c and d == b and c - a >= 15, (kind, seed, k, a, b, c, d)
+                assert not contact[a:c].any()
+                np.testing.assert_array_equal(target[a:b], np.broadcast_to(target[c], (b - a, 3)))
+                # the target during the reach is where the hand is going: far at the start, reached at the contact
+                hand = it.motion.joints[a:b, HAND_JOINTS[k]]
+                gap = np.linalg.norm(hand - target[c], axis=-1)
+                assert gap[0] > 0.05 and gap[c - a] <= 0.02 and gap[0] > gap[(c - a) // 2] > gap[c - a], (kind, seed, k)
+        if kind in ("no_contact", "locomotion"):
+            assert np.isnan(it.hand_targets).all()
+
+
+@pytest.mark.parametrize("kind", ["no_contact", "right_hand", "free_interaction"])
+def test_seated_hands_rest_on_top_of_the_thighs_when_not_touching(generated, kind):
+    for seed in SEEDS:
+        it = generated[kind, seed]
+        j = it.motion.joints
+        seated = j[:, 0, 2] <= j[:, 0, 2].min() + 0.01
+        for k, (hip, knee) in enumerate(THIGHS):
+            # away from the touches: no target now and none in the second before (the hand lets go over < 1 s)
+            m = seated & ~_after(np.isfinite(it.hand_targets[:, k, 0]), 30)
+            assert m.sum() >= 15, (kind, seed, k)
+            a, b, h = j[m, hip], j[m, knee], j[m, HAND_JOINTS[k]]
+            s = np.clip(np.sum((h - a) * (b - a), -1) / np.sum((b - a) ** 2, -1), 0, 1)
+            on = a + s[:, None] * (b - a)
+            assert np.all((s > 0.3) & (s < 0.8)), (kind, seed, k)  # along the thigh, between hip and knee
+            assert np.all(h[:, 2] - on[:, 2] >= 0.05), (kind, seed, k)  # above the femur: on the thigh's top
+            assert np.all(np.linalg.norm(h - on, axis=-1) <= 0.11), (kind, seed, k)
+            assert np.all(h[:, 2] >= it.chair.seat_height_m + 0.10), (kind, seed, k)
+
+
+@pytest.mark.parametrize("kind", INTERACTION_TYPES)
+def test_contacts_by_type(generated, labelled, kind):
     right = {"right_hand": True, "left_hand": False, "no_contact": False, "locomotion": False}
     left = {"right_hand": False, "left_hand": True, "no_contact": False, "locomotion": False}
     for seed in SEEDS:
@@ -62,11 +127,22 @@ def test_contacts_by_type(generated, kind):
             assert (it.hand_contacts[:, 0] & it.hand_contacts[:, 1]).any()
         else:  # free: at least one touch
             assert r or l
-        labels = interaction_labels(it.motion, ChairMesh(*chair_mesh(it.chair)))
+        labels = labelled[kind, seed]
         seated = labels.labels[:, 0]
         assert seated.any() == (kind != "locomotion"), (kind, seed)
         # the project's own labeller finds the hands in contact wherever the generator says so
         assert np.all(labels.hand_contacts[it.hand_contacts]), (kind, seed)
+
+
+@pytest.mark.parametrize("kind", INTERACTION_TYPES)
+def test_the_labeller_finds_no_hand_contact_away_from_the_generators_touches(generated, labelled, kind):
+    # resting on the thighs, sitting down or standing up, a hand stays beyond the labeller's 5 cm of the chair:
+    # it finds contacts only from a reach through the second after its let-go
+    for seed in SEEDS:
+        it, labels = generated[kind, seed], labelled[kind, seed]
+        for k in range(2):
+            near = _after(np.isfinite(it.hand_targets[:, k, 0]), 30)
+            assert not (labels.hand_contacts[:, k] & ~near).any(), (kind, seed, k)
 
 
 def test_sides_are_the_smpl_sides(generated):
