@@ -38,12 +38,18 @@ def atomic_output(path: str | Path, mode: str = "w") -> Iterator[IO]:
         raise
 
 
-def load_npz(path: str | Path, what: str = "npz") -> dict[str, np.ndarray]:
-    """Every array of an npz file, read with pickles refused; InputError naming the file otherwise."""
+def load_npz(path: str | Path, what: str = "npz", *, keys=None, missing_hint: str = "") -> dict[str, np.ndarray]:
+    """Every array of an npz file (or only ``keys``: the others are not decompressed), read with pickles
+    refused; InputError naming the file otherwise, and naming the keys it lacks (then ``missing_hint``)."""
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as npz:
-            return {key: npz[key] for key in npz.files}
+            if keys is None:
+                return {key: npz[key] for key in npz.files}
+            missing = [key for key in keys if key not in npz.files]
+            if missing:
+                raise InputError(f"{path}: lacks the arrays {', '.join(missing)}{missing_hint}")
+            return {key: npz[key] for key in keys}
     except FileNotFoundError:
         raise InputError(f"{path}: no such file") from None
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:

@@ -85,6 +85,14 @@ class DatasetSequence:
 
 
 # ---- checks -----------------------------------------------------------------------------------------
+def interaction_from_hands(hand_contacts: np.ndarray) -> str:
+    """The table-1 type a seated sequence's (T, 2) hand contacts (right, left) make: both_hands,
+    right_hand, left_hand or no_contact (free_interaction and locomotion are what a source says)."""
+    right, left = (bool(np.asarray(hand_contacts)[:, k].any()) for k in range(HAND_COUNT))
+    return {(True, True): "both_hands", (True, False): "right_hand", (False, True): "left_hand",
+            (False, False): "no_contact"}[(right, left)]
+
+
 def check_name(name: str) -> str:
     """A sequence name that is a safe folder name (UsageError otherwise)."""
     if not isinstance(name, str) or not NAME_PATTERN.match(name):

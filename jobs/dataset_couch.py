@@ -25,9 +25,9 @@ Per sequence:
    the backrest). Where its facing is ambiguous (no backrest) and the person sits on it for at least
    MIN_SEATED_S, x is turned to the seated person's mean facing (synth.features.character_roots).
    The Motion and the mesh are moved into that frame.
-5. Hand contacts and targets: synth.labels.interaction_labels; a contact before the first seated
-   frame (a hand on the armrest while sitting down), which the labels give no target, takes its own
-   contact point (the layout: a contact's point is its target; counted in meta). The interaction type: info.json's
+5. Hand contacts and targets: synth.labels.interaction_labels (a contact before the first seated
+   frame, a hand on the armrest while sitting down, has its own point as target there too). The
+   interaction type: info.json's
    "interaction" (or "interaction_type") where it is one of INTERACTION_TYPES, else from the hands
    that touch the chair (right_hand, left_hand, both_hands, no_contact).
 
@@ -48,10 +48,10 @@ from core.errors import InputError, UsageError
 from fusion.align import RigidTransform, yaw_matrix
 from fusion.chair import ChairPose, average_chair_pose
 from ingest.couch_dataset import CouchSequence, list_couch_sequences, read_couch_sequence, read_couch_split
-from ingest.dataset_files import INTERACTION_TYPES, DatasetSequence
+from ingest.dataset_files import INTERACTION_TYPES, DatasetSequence, interaction_from_hands
 from synth.chair import ChairMesh, estimate_chair_frame
 from synth.features import character_roots
-from synth.labels import InteractionLabels, interaction_labels
+from synth.labels import interaction_labels
 from synth.layout import SERIES_FPS
 
 UP_METHODS = ("feet", "body")
@@ -196,24 +196,11 @@ def interaction_of(info: dict, hand_contacts: np.ndarray) -> tuple[str, str]:
     named = next(((k, info[k]) for k in INFO_INTERACTION_KEYS if k in info), None)
     if named is not None and named[1] in INTERACTION_TYPES:
         return str(named[1]), f"info.json {named[0]!r}"
-    right, left = (bool(hand_contacts[:, k].any()) for k in range(2))
-    kind = {(True, True): "both_hands", (True, False): "right_hand", (False, True): "left_hand",
-            (False, False): "no_contact"}[(right, left)]
+    kind = interaction_from_hands(hand_contacts)
     how = "hand contacts"
     if named is not None:
         how += f" (info.json {named[0]!r} {named[1]!r} is not one of {', '.join(INTERACTION_TYPES)})"
     return kind, how
-
-
-def contact_targets(labels: InteractionLabels) -> tuple[np.ndarray, list[int]]:
-    """The labels' hand targets with every contact frame given its own contact point where the
-    labels have none (synth.labels sets targets from the first seated frame on, so a touch while
-    sitting down has none, and the dataset layout holds that a contact's point is its target), and
-    the number of frames so filled per hand."""
-    targets = labels.hand_targets.copy()
-    missing = labels.hand_contacts & np.isnan(targets[..., 0])
-    targets[missing] = labels.hand_points[missing]
-    return targets, [int(x) for x in missing.sum(axis=0)]
 
 
 def _stats(values: np.ndarray, digits: int) -> dict:
@@ -258,7 +245,6 @@ def couch_sequence(record: CouchSequence, *, up="feet", skeleton: Skeleton | Non
             facing = f"from the seated person ({int(seated.sum())} frames); the mesh's was {facing}"
         else:
             facing += f"; seated under {MIN_SEATED_S:g} s, so the person could not give it"
-    targets, filled = contact_targets(labels)
     kind, how = interaction_of(record.info, labels.hand_contacts)
     feet = moved.joints[moved.valid][:, FOOT_JOINTS, 2].min(axis=1)
     meta = {
@@ -278,9 +264,9 @@ def couch_sequence(record: CouchSequence, *, up="feet", skeleton: Skeleton | Non
                        "inliers": int(pose.inlier.sum())},
         "feet_floor_m": round(float(np.median(feet)), 4),
         "hand_contact_frames": [int(x) for x in labels.hand_contacts.sum(axis=0)],
-        "targets_before_seated": filled,
     }
-    return DatasetSequence(record.name, moved, labels.hand_contacts, targets, vertices, record.triangles, meta)
+    return DatasetSequence(record.name, moved, labels.hand_contacts, labels.hand_targets, vertices, record.triangles,
+                           meta)
 
 
 def couch_sequences(root: str | Path, *, fit: str | None = None, object_fit: str | None = None, up="feet",

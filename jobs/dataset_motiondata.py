@@ -53,7 +53,7 @@ from core.errors import InputError
 from fusion.align import RigidTransform
 from fusion.metrics import contact_runs
 from ingest.chairs import load_chair_triangles
-from ingest.dataset_files import NAME_PATTERN, SPLITS, DatasetSequence
+from ingest.dataset_files import NAME_PATTERN, SPLITS, DatasetSequence, interaction_from_hands
 from ingest.motiondata import UNITY_TO_WORLD, MotionDataClip, read_motiondata
 from sim.chairs import ChairParameters
 from synth.chair import ChairMesh, estimate_chair_frame
@@ -268,8 +268,9 @@ def hands(motion: Motion, sensors: dict[str, np.ndarray], chair: ChairMesh, real
             continue
         if labels is None:
             labels = interaction_labels(motion, chair)
-        # the geometry's contact runs and points, but this module's target rule: interaction_labels
-        # gives targets only from the first seated frame on, and the layout wants one on every contact
+        # the geometry's contact runs and points, but this module's target rule (run_targets): every
+        # frame before a run carries its point, seated or not; interaction_labels carries a coming
+        # contact only from the first seated frame on
         contacts[:, k] = labels.hand_contacts[:, k]
         runs = contact_runs(contacts[:, k])
         targets[:, k] = run_targets(contacts[:, k], [labels.hand_points[a, k] for a, _ in runs])
@@ -280,11 +281,7 @@ def hands(motion: Motion, sensors: dict[str, np.ndarray], chair: ChairMesh, real
 
 def interaction_type(contacts: np.ndarray, sits: bool) -> str:
     """locomotion for a clip that never sits, else by the hands that touch (right, left)."""
-    if not sits:
-        return "locomotion"
-    right, left = bool(contacts[:, 0].any()), bool(contacts[:, 1].any())
-    return {(True, True): "both_hands", (True, False): "right_hand", (False, True): "left_hand"}.get(
-        (right, left), "no_contact")
+    return interaction_from_hands(contacts) if sits else "locomotion"
 
 
 # ---- one clip ----------------------------------------------------------------------------------------

@@ -40,7 +40,6 @@ import json
 import logging
 import math
 import time
-import zipfile
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -50,6 +49,7 @@ import torch
 from torch import nn
 
 from core.errors import InputError, UsageError
+from core.files import load_npz
 from synth.checkpoint import (
     NETWORK_CLASSES,
     Checkpoint,
@@ -168,17 +168,8 @@ def _read_json(path: Path) -> dict:
 
 def _read_arrays(path: Path, names: tuple[str, ...]) -> dict[str, np.ndarray]:
     """The named arrays of an npz (only those: a ContactNet run need not read the PoseNet blocks)."""
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            missing = [n for n in names if n not in npz.files]
-            if missing:
-                raise InputError(f"{path}: lacks the arrays {', '.join(missing)} (rebuild it with `cli.py dataset "
-                                 "build`)")
-            return {n: npz[n] for n in names}
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file (listed in the manifest)") from None
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
-        raise InputError(f"{path}: not a readable npz without pickles ({error})") from None
+    return load_npz(path, "npz without pickles", keys=names,
+                    missing_hint=" (rebuild it with `cli.py dataset build`)")
 
 
 def open_features(root: str | Path, config: CouchConfig) -> FeatureFolder:
