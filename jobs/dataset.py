@@ -87,6 +87,9 @@ PELVIS_ABOVE_SEAT_M = 0.09
 SEATED_DROP_M = 0.06  # seated: the pelvis this far below its standing height (the 90th percentile) ...
 SEATED_SPEED_M_S = 0.15  # ... and its ground speed under this
 STOOL_OFF_PATH_M = 1.0  # the walk's stool stands this far to the side of the path's midpoint
+# A walk whose pelvis ends less than this from where it started has no walking direction: the stool
+# is then placed by the person's mean facing instead.
+MIN_PATH_M = 0.10
 # The stool: no back, no armrests, four legs (sim.chairs, whose seats reach bar-stool heights).
 STOOL = {"seat_width_m": 0.40, "seat_depth_m": 0.40, "seat_thickness_m": 0.04, "legs": "four",
          "leg_thickness_m": 0.035, "back": False, "armrests": False}
@@ -141,6 +144,33 @@ def seated_frames(motion: Motion) -> np.ndarray:
     return (pelvis[:, 2] < standing - SEATED_DROP_M) & (speed < SEATED_SPEED_M_S)
 
 
+def seated_placement(motion: Motion, seated: np.ndarray) -> tuple[RigidTransform, float]:
+    """The frame of a stool under a sitter: its origin the median seated pelvis on the floor, its x
+    the seated person's mean facing (synth.features.character_roots); and the seat height it needs,
+    PELVIS_ABOVE_SEAT_M below the median seated pelvis."""
+    pelvis = motion.joints[seated, 0]
+    _, forward = character_roots(motion.joints[seated])
+    seat_height = float(np.median(pelvis[:, 2])) - PELVIS_ABOVE_SEAT_M
+    return _yaw_transform(np.median(pelvis[:, :2], axis=0), forward[:, :2].mean(axis=0)), seat_height
+
+
+def path_placement(motion: Motion) -> tuple[RigidTransform, str]:
+    """The frame of a stool STOOL_OFF_PATH_M to the walker's left of the path's midpoint, facing the
+    path; for a pelvis that moves under MIN_PATH_M, to the person's left of the mean facing. Also how."""
+    ground = motion.joints[:, 0, :2]
+    along = ground[-1] - ground[0]
+    length = float(np.linalg.norm(along))
+    if length >= MIN_PATH_M:
+        along, how = along / length, "the walker's left of the path's midpoint"
+    else:
+        _, forward = character_roots(motion.joints)
+        along = forward[:, :2].mean(axis=0)
+        along, how = along / max(float(np.linalg.norm(along)), 1e-9), (
+            f"the person's left (the pelvis moves {length:.2f} m: no path, the mean facing instead)")
+    side = np.array([-along[1], along[0]])  # the walker's left
+    return _yaw_transform(ground.mean(axis=0) + STOOL_OFF_PATH_M * side, -side), how  # facing the path
+
+
 def _no_hands(frames: int) -> tuple[np.ndarray, np.ndarray]:
     return np.zeros((frames, 2), bool), np.full((frames, 2, 3), np.nan)
 
@@ -161,12 +191,8 @@ def cmu_sequences(cmu_dir: Path = CMU_DIR) -> list[DatasetSequence]:
     seated = seated_frames(sitting)
     if seated.sum() < SERIES_FPS:
         raise InputError(f"{paths[CMU_SITTING]}: under a second of seated frames (pelvis low and still) found")
-    pelvis = sitting.joints[seated, 0]
-    _, forward = character_roots(sitting.joints[seated])
-    facing = forward[:, :2].mean(axis=0)
-    seat_height = float(np.median(pelvis[:, 2])) - PELVIS_ABOVE_SEAT_M
+    to_chair, seat_height = seated_placement(sitting, seated)
     vertices, triangles, chair_meta = stool_mesh(seat_height)
-    to_chair = _yaw_transform(np.median(pelvis[:, :2], axis=0), facing)
     out = []
     sit = transform_motion(sitting, to_chair)
     out.append(DatasetSequence(f"cmu_{CMU_SITTING}", sit, *_no_hands(sit.frame_count), vertices, triangles, {
@@ -175,12 +201,7 @@ def cmu_sequences(cmu_dir: Path = CMU_DIR) -> list[DatasetSequence]:
         "hand_contacts": "none in the data: all False, targets NaN"}))
 
     walk = read_motion(paths[CMU_WALK]).resample(SERIES_FPS)
-    ground = walk.joints[:, 0, :2]
-    along = ground[-1] - ground[0]
-    along = along / max(float(np.linalg.norm(along)), 1e-9)
-    side = np.array([-along[1], along[0]])  # the walker's left
-    origin = ground.mean(axis=0) + STOOL_OFF_PATH_M * side
-    w = transform_motion(walk, _yaw_transform(origin, -side))  # the stool faces the path
+    w = transform_motion(walk, path_placement(walk)[0])
     out.append(DatasetSequence(f"cmu_{CMU_WALK}", w, *_no_hands(w.frame_count), vertices, triangles, {
         "interaction": "locomotion", "source": f"cmu {paths[CMU_WALK].name}", "chair": chair_meta,
         "stool_off_path_m": STOOL_OFF_PATH_M, "hand_contacts": "none in the data: all False, targets NaN"}))

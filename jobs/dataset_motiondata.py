@@ -58,7 +58,6 @@ from ingest.motiondata import UNITY_TO_WORLD, MotionDataClip, read_motiondata
 from sim.chairs import ChairParameters
 from synth.chair import ChairMesh, estimate_chair_frame
 from synth.contact import project_contacts
-from synth.features import character_roots
 from synth.labels import interaction_labels
 from synth.layout import SERIES_FPS
 
@@ -71,9 +70,6 @@ WRIST_SENSORS = ("right_wrist", "left_wrist")  # right then left, as the layout'
 # A seated pelvis farther than this outside the mesh's footprint means the mesh is not in the clip's
 # world (a scan in its own coordinates): nobody sits 10 cm beside a seat.
 SEAT_FOOTPRINT_MARGIN_M = 0.10
-# A clip whose pelvis ends less than this from where it started has no walking direction: the stool
-# is then placed by the person's mean facing instead.
-MIN_PATH_M = 0.10
 _UNSAFE = re.compile(r"[^A-Za-z0-9_.-]")
 
 
@@ -161,40 +157,26 @@ class PlacedChair:
 
 def stool_under_pelvis(motion: Motion, seated: np.ndarray) -> PlacedChair:
     """A stool under the median seated pelvis, facing the seated person's mean facing
-    (jobs.dataset.cmu_sequences' rule)."""
-    from jobs.dataset import PELVIS_ABOVE_SEAT_M, _yaw_transform, stool_mesh
+    (jobs.dataset.seated_placement, cmu_sequences' rule)."""
+    from jobs.dataset import PELVIS_ABOVE_SEAT_M, seated_placement, stool_mesh
 
-    pelvis = motion.joints[seated, 0]
-    _, forward = character_roots(motion.joints[seated])
-    seat_height = float(np.median(pelvis[:, 2])) - PELVIS_ABOVE_SEAT_M
+    to_chair, seat_height = seated_placement(motion, seated)
     vertices, triangles, meta = stool_mesh(seat_height)
     meta["placement"] = (f"no mesh beside the clip: a stool under the median seated pelvis ({int(seated.sum())} "
                          f"frames), its seat {PELVIS_ABOVE_SEAT_M} m below it, facing the seated person's way")
-    to_chair = _yaw_transform(np.median(pelvis[:, :2], axis=0), forward[:, :2].mean(axis=0))
     return PlacedChair(to_chair, vertices, triangles, meta)
 
 
 def stool_beside_path(motion: Motion) -> PlacedChair:
-    """For a clip that never sits: a stool of sim.chairs' default seat height STOOL_OFF_PATH_M to the walker's left of the path's midpoint,
-    facing the path (cmu 07_01's rule); a path shorter than MIN_PATH_M walks the person's facing."""
-    from jobs.dataset import STOOL_OFF_PATH_M, _yaw_transform, stool_mesh
+    """For a clip that never sits: a stool of sim.chairs' default seat height beside the path, facing
+    it (jobs.dataset.path_placement, cmu 07_01's rule)."""
+    from jobs.dataset import STOOL_OFF_PATH_M, path_placement, stool_mesh
 
-    ground = motion.joints[:, 0, :2]
-    along = ground[-1] - ground[0]
-    length = float(np.linalg.norm(along))
-    if length >= MIN_PATH_M:
-        along, how = along / length, "the walker's left of the path's midpoint"
-    else:
-        _, forward = character_roots(motion.joints)
-        along = forward[:, :2].mean(axis=0)
-        along, how = along / max(float(np.linalg.norm(along)), 1e-9), (
-            f"the person's left (the pelvis moves {length:.2f} m: no path, the mean facing instead)")
-    side = np.array([-along[1], along[0]])
+    to_chair, how = path_placement(motion)
     vertices, triangles, meta = stool_mesh(ChairParameters().seat_height_m)
     meta["placement"] = f"no mesh beside the clip and it never sits: a stool {STOOL_OFF_PATH_M} m to {how}, facing it"
     meta["stool_off_path_m"] = STOOL_OFF_PATH_M
-    origin = ground.mean(axis=0) + STOOL_OFF_PATH_M * side
-    return PlacedChair(_yaw_transform(origin, -side), vertices, triangles, meta)
+    return PlacedChair(to_chair, vertices, triangles, meta)
 
 
 def chair_from_mesh(path: Path) -> PlacedChair:
