@@ -65,12 +65,11 @@ from body.skeleton import axis_angle_to_matrix
 from body.smpl_model import restricted_load
 from core.errors import InputError, UsageError
 from ingest.chairs import load_chair_triangles
-from ingest.dataset_files import NAME_PATTERN
+from ingest.dataset_files import NAME_PATTERN, SPLIT_FILE, read_split_file
 from ingest.smpl_fits import FIT_FOLDER, frame_time, load_fit_folder
 
 SEQUENCES_DIR = "sequences"
 OBJECTS_DIR = "objects"
-SPLIT_FILE = "split.json"
 INFO_FILE = "info.json"
 OBJECT_KEY = "cat"  # info.json's object name
 # BEHAVE files every chair's fits under its detector's class name "chair" (SeqInfo.get_obj_name(convert=True)).
@@ -78,7 +77,6 @@ CHAIR_FOLDER = "chair"
 OBJECT_FIT_SUFFIX = "_fit.pkl"
 NOT_SEQUENCES = (OBJECTS_DIR, "calibs")  # DIR's folders that are never sequences
 CENTRES = ("mean", "none")
-SPLITS = ("train", "test")
 
 
 @dataclass(frozen=True)
@@ -141,24 +139,9 @@ def read_couch_split(root: str | Path, names: list[str]) -> tuple[dict[str, list
     """DIR/split.json restricted to ``names`` (the sequences present), and the names it lists that are
     absent (sorted); (None, []) when DIR has no split.json. InputError for a file that is not an
     object with the lists "train" and "test" of names, or a name in both."""
-    path = Path(root) / SPLIT_FILE
-    if not path.is_file():
+    lists = read_split_file(Path(root) / SPLIT_FILE, exact_keys=False)
+    if lists is None:
         return None, []
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise InputError(f"{path}: not readable JSON ({error})") from None
-    if not isinstance(data, dict) or any(k not in data for k in SPLITS):
-        raise InputError(f"{path}: a split is an object with the lists {' and '.join(SPLITS)}")
-    lists = {}
-    for key in SPLITS:
-        value = data[key]
-        if not isinstance(value, list) or not all(isinstance(n, str) for n in value):
-            raise InputError(f"{path}: {key} must be a list of sequence names")
-        lists[key] = value
-    both = sorted(set(lists["train"]) & set(lists["test"]))
-    if both:
-        raise InputError(f"{path}: {', '.join(both)} {'is' if len(both) == 1 else 'are'} in both train and test")
     present = set(names)
     split = {k: sorted(set(v) & present) for k, v in lists.items()}
     absent = sorted((set(lists["train"]) | set(lists["test"])) - present)

@@ -212,27 +212,42 @@ def list_sequences(root: str | Path) -> list[str]:
 
 
 # ---- the split ------------------------------------------------------------------------------------
-def _check_split(split, where: str, error: type[Exception]) -> dict[str, list[str]]:
-    if not isinstance(split, dict) or set(split) != set(SPLITS):
-        raise error(f"{where}: a split is an object with exactly the lists {' and '.join(SPLITS)}")
+def check_split(split, where: str, error: type[Exception] = InputError, *, exact_keys: bool = True,
+                layout_names: bool = False) -> dict[str, list[str]]:
+    """A split's {"train": [...], "test": [...]} checked: lists of strings, no name in both; with
+    ``exact_keys`` no other key; with ``layout_names`` every name a valid sequence folder name
+    (NAME_PATTERN) and none listed twice. ``error`` (naming ``where``) otherwise."""
+    if not isinstance(split, dict) or not (set(split) == set(SPLITS) if exact_keys else set(SPLITS) <= set(split)):
+        raise error(f"{where}: a split is an object with {'exactly ' if exact_keys else ''}the lists "
+                    f"{' and '.join(SPLITS)}")
     out = {}
     for key in SPLITS:
         names = split[key]
-        if not isinstance(names, list) or not all(isinstance(n, str) and NAME_PATTERN.match(n) for n in names):
+        if not isinstance(names, list) or not all(
+                isinstance(n, str) and (not layout_names or NAME_PATTERN.match(n)) for n in names):
             raise error(f"{where}: {key} must be a list of sequence names")
-        if len(set(names)) != len(names):
+        if layout_names and len(set(names)) != len(names):
             raise error(f"{where}: {key} names a sequence twice")
         out[key] = list(names)
     both = sorted(set(out["train"]) & set(out["test"]))
     if both:
-        raise error(f"{where}: {', '.join(both)} {'is' if len(both) == 1 else 'are'} in both train and test")
+        raise error(f"{where}: {', '.join(both)} in both train and test")
     return out
+
+
+def read_split_file(path: str | Path, *, exact_keys: bool = True) -> dict[str, list[str]] | None:
+    """A split.json of another layout (check_split's lists of names, whatever they name), or None
+    where there is no such file; InputError naming it when it is not readable JSON or no split."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    return check_split(_read_json(path, "split"), str(path), exact_keys=exact_keys)
 
 
 def write_split(root: str | Path, train: list[str], test: list[str]) -> Path:
     """Write ROOT/split.json; every name must be a sequence folder of ROOT already."""
     root = Path(root)
-    split = _check_split({"train": list(train), "test": list(test)}, "split", UsageError)
+    split = check_split({"train": list(train), "test": list(test)}, "split", UsageError, layout_names=True)
     absent = [n for n in split["train"] + split["test"] if not (root / n).is_dir()]
     if absent:
         raise UsageError(f"the split names {', '.join(absent)}, which {root} has no folder for")
@@ -247,7 +262,7 @@ def read_split(root: str | Path) -> dict[str, list[str]]:
     """ROOT/split.json, checked: disjoint lists of sequences ROOT has."""
     root = Path(root)
     path = root / SPLIT_FILE
-    split = _check_split(_read_json(path, "dataset folder"), str(path), InputError)
+    split = check_split(_read_json(path, "dataset folder"), str(path), layout_names=True)
     absent = [n for n in split["train"] + split["test"] if not (root / n).is_dir()]
     if absent:
         raise InputError(f"{path}: names {', '.join(absent)}, which {root} has no sequence folder for")

@@ -39,7 +39,6 @@ those clips; without it the split is None (build_dataset draws one).
 """
 from __future__ import annotations
 
-import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,7 +52,14 @@ from core.errors import InputError
 from fusion.align import RigidTransform
 from fusion.metrics import contact_runs
 from ingest.chairs import load_chair_triangles
-from ingest.dataset_files import NAME_PATTERN, SPLITS, DatasetSequence, interaction_from_hands
+from ingest.dataset_files import (
+    NAME_PATTERN,
+    SPLIT_FILE,
+    SPLITS,
+    DatasetSequence,
+    interaction_from_hands,
+    read_split_file,
+)
 from ingest.motiondata import UNITY_TO_WORLD, MotionDataClip, read_motiondata
 from sim.chairs import ChairParameters
 from synth.chair import ChairMesh, estimate_chair_frame
@@ -63,7 +69,6 @@ from synth.layout import SERIES_FPS
 
 CLIP_PATTERN = "*.asset"
 MESH_SUFFIXES = (".obj", ".ply")
-SPLIT_FILE = "split.json"
 SIT_STYLE = "Sit"
 STYLE_LEVEL = 0.5  # style values are weights from 0 to 1: above one half a style is the frame's
 WRIST_SENSORS = ("right_wrist", "left_wrist")  # right then left, as the layout's hands
@@ -324,18 +329,9 @@ def read_clip_split(root: Path, names_of: dict[str, list[str]]) -> dict[str, lis
     """DIR/split.json of clip stems as the split of their sequences' names, or None without one;
     InputError naming the file for bad JSON, a wrong shape, a clip in both lists or one not in DIR."""
     path = Path(root) / SPLIT_FILE
-    if not path.is_file():
+    split = read_split_file(path)
+    if split is None:
         return None
-    try:
-        split = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise InputError(f"{path}: not readable JSON ({error})") from None
-    if not isinstance(split, dict) or set(split) != set(SPLITS) or not all(
-            isinstance(split[s], list) and all(isinstance(n, str) for n in split[s]) for s in SPLITS):
-        raise InputError(f"{path}: a split is an object with exactly the lists {' and '.join(SPLITS)} of clip stems")
-    both = sorted(set(split["train"]) & set(split["test"]))
-    if both:
-        raise InputError(f"{path}: {', '.join(both)} in both train and test")
     unknown = sorted({n for s in SPLITS for n in split[s]} - set(names_of))
     if unknown:
         raise InputError(f"{path}: names {', '.join(unknown)}, which {root} has no clip of (stems: "
