@@ -86,7 +86,6 @@ from synth.features import (
     HAND_JOINTS,
     CouchFeatures,
     FeatureExtractor,
-    character_roots,
     directions_to_root_frame,
     goals,
     ground_speed,
@@ -248,8 +247,9 @@ def couch_targets(extractor: FeatureExtractor, motion: Motion, features: CouchFe
     keys = key_frames(t)
     nj = len(BODY_JOINTS)
     joints = m.joints
-    root, forward = character_roots(joints)
-    rot = root_rotations(forward)
+    # the roots the features were written in (their rotation's x axis is the facing)
+    root, rot = features.root_position, features.root_rotation
+    forward = np.ascontiguousarray(rot[:, :, 0])
     labels = features.labels.astype(bool)
     seated = labels[:, LABELS.index("pelvis")]
     style = styles(seated, ground_speed(root, fps), extractor.settings.walk_speed_m_s)
