@@ -124,8 +124,7 @@ def score(joints: np.ndarray, poses: np.ndarray, time: np.ndarray, truth: Motion
         "foot_slide_speed_cm_s": _r(metrics.foot_slide_speed_cm_s(j, contacts, t)),
         "jitter_ratio": _r(jitter),
         "ends_ratio": _r(ends),
-        "planted_max_deviation_cm": _r(_planted_deviation_cm(j, contacts)),
-        **_truly_planted(j, at.joints, contacts),
+        **_planted(j, at.joints, contacts),
     }
 
 
@@ -144,20 +143,17 @@ def _run_deviations_cm(joints: np.ndarray, contacts: np.ndarray) -> list[tuple[i
     return out
 
 
-def _planted_deviation_cm(joints: np.ndarray, contacts: np.ndarray) -> float:
-    """The largest distance of a foot joint from its mean over a true contact run (cm), over all runs."""
-    return max((d for *_, d in _run_deviations_cm(joints, contacts)), default=0.0)
-
-
-def _truly_planted(joints: np.ndarray, truth_joints: np.ndarray, contacts: np.ndarray) -> dict:
-    """The planted measure on the contact runs where the truth's own foot point is planted (within
+def _planted(joints: np.ndarray, truth_joints: np.ndarray, contacts: np.ndarray) -> dict:
+    """The largest distance of a foot joint from its mean over a true contact run (cm), over all runs;
+    and the same on the contact runs where the truth's own foot point is planted (within
     PLANTED_TARGET_CM of its run mean). The real clips' contacts come from a detector on the optical
     truth, whose runs include heel roll and toe pivots of several cm: there a method that followed the
     truth exactly would "fail" the plain measure, so the target is checked on the runs that are planted."""
-    truth_runs = _run_deviations_cm(truth_joints, contacts)
     method_runs = {(k, a, b): d for k, a, b, d in _run_deviations_cm(joints, contacts)}
+    truth_runs = _run_deviations_cm(truth_joints, contacts)
     planted = [(k, a, b) for k, a, b, d in truth_runs if d <= PLANTED_TARGET_CM]
-    return {"planted_max_on_truly_planted_runs_cm": _r(max((method_runs[r] for r in planted), default=None)),
+    return {"planted_max_deviation_cm": _r(max(method_runs.values(), default=0.0)),
+            "planted_max_on_truly_planted_runs_cm": _r(max((method_runs[r] for r in planted), default=None)),
             "truly_planted_runs": f"{len(planted)} of {len(truth_runs)}"}
 
 
