@@ -389,6 +389,11 @@ class ExpertLinear(nn.Module):
     For sample b with expert weights alpha (B x K): W_b = sum_k alpha_bk W_k (in x out) and
     y_b = x_b W_b + sum_k alpha_bk c_k. Each expert is initialised as an ``nn.Linear`` of the same
     sizes would be (uniform in +-1 / sqrt(in)).
+
+    Computed as y_b = sum_k alpha_bk (x_b W_k + c_k), the same sum in another order: every expert
+    runs as one batched matmul and only (K x B x out) outputs are blended. Building each sample's
+    W_b instead writes B x in x out weights per layer and was 8.6x slower to train at batch 32 on
+    2 CPU cores; at batch 1 both read every expert once and cost the same.
     """
 
     def __init__(self, in_size: int, out_size: int, experts: int) -> None:
@@ -407,8 +412,8 @@ class ExpertLinear(nn.Module):
 
     def forward(self, x: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
         """x (B x in), alpha (B x K) -> (B x out)."""
-        weight = torch.einsum("bk,kio->bio", alpha, self.weight)  # W_b = sum_k alpha_bk W_k
-        return torch.einsum("bi,bio->bo", x, weight) + alpha @ self.bias
+        per_expert = torch.matmul(x.unsqueeze(0), self.weight)  # (K x B x out): x_b W_k
+        return torch.einsum("bk,kbo->bo", alpha, per_expert) + alpha @ self.bias
 
 
 class _ExpertMLP(nn.Module):
