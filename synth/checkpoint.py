@@ -12,7 +12,7 @@ A file holds:
 - metadata ``couch``, one JSON object: ``format`` = FORMAT, the CouchConfig, the feature layout's
   version and fingerprint, the networks present, the storage dtype, the data's provenance, the
   training state (epoch, epochs planned, seed, loss history, elapsed seconds, scheduled-sampling
-  state), the optimisers' non-tensor state (param_groups: lr, betas, ...), the schedulers' state and
+  state, the training settings), the optimisers' non-tensor state (param_groups: lr, betas, ...), the schedulers' state and
   the python and numpy RNG states. One metadata key, not several: safetensors writes its metadata
   keys in no fixed order, and one key keeps a saved file byte for byte reproducible.
 
@@ -48,7 +48,7 @@ from core.files import atomic_output
 from synth.layout import FINGERPRINTS, CouchLayouts, layouts_for
 from synth.networks import ContactNet, ControlNet, CouchConfig, CouchNetworks, PoseNet
 
-FORMAT = "couch-checkpoint-1"
+FORMAT = "couch-checkpoint-2"  # 2: TrainingState.settings (1 kept them in Adam's parameter group)
 METADATA_KEY = "couch"  # the safetensors metadata key that holds the checkpoint's JSON
 NETWORK_CLASSES: dict[str, type[nn.Module]] = {"contactnet": ContactNet, "controlnet": ControlNet,
                                                "posenet": PoseNet}
@@ -80,7 +80,9 @@ class TrainingState:
     """Where a training run stands: ``epoch`` epochs done of ``epochs`` planned, from ``seed``;
     ``loss_history`` one mapping of loss name -> value per epoch done; ``elapsed_s`` the training
     time so far; ``teacher_forcing`` ControlNet's scheduled-sampling probability for the next epoch
-    (None for the other networks)."""
+    (None for the other networks); ``settings`` how the run trains (synth.training.TrainSettings as
+    JSON scalars: batch size, learning rates, ...; None where a file was saved outside a run), so a
+    resumed run continues with the settings it started with."""
 
     epoch: int
     epochs: int
@@ -88,6 +90,7 @@ class TrainingState:
     loss_history: tuple[Mapping[str, float], ...] = ()
     elapsed_s: float = 0.0
     teacher_forcing: float | None = None
+    settings: Mapping[str, str | int | float | bool | None] | None = None
 
     def __post_init__(self) -> None:
         if not _is_int(self.epochs) or self.epochs < 0:
@@ -105,11 +108,16 @@ class TrainingState:
         if self.teacher_forcing is not None and not (_is_number(self.teacher_forcing)
                                                      and 0.0 <= self.teacher_forcing <= 1.0):
             raise UsageError(f"TrainingState.teacher_forcing must be in [0, 1] or None, not {self.teacher_forcing!r}")
+        if self.settings is not None and not (isinstance(self.settings, Mapping) and all(
+                isinstance(k, str) and (v is None or isinstance(v, (str, int, float, bool)))
+                for k, v in self.settings.items())):
+            raise UsageError(f"TrainingState.settings must map names to JSON scalars or be None, not {self.settings!r}")
 
     def to_dict(self) -> dict:
         return {"epoch": self.epoch, "epochs": self.epochs, "seed": self.seed,
                 "loss_history": [dict(e) for e in self.loss_history], "elapsed_s": self.elapsed_s,
-                "teacher_forcing": self.teacher_forcing}
+                "teacher_forcing": self.teacher_forcing,
+                "settings": dict(self.settings) if self.settings is not None else None}
 
     @classmethod
     def from_dict(cls, data: Mapping, where: str = "training") -> TrainingState:

@@ -29,9 +29,8 @@ Determinism: with a seed the initial weights, the shuffling (a torch.Generator),
 VAE noise (torch's global generator) and the scheduled-sampling draws (a generator of their own)
 are fixed; on CPU torch.use_deterministic_algorithms is on while training. A checkpoint is written
 atomically after every epoch with the optimiser, scheduler, RNG and generator states
-(synth.checkpoint), so a resumed run continues bit for bit. The settings (batch size, learning
-rates, stride) travel in the optimiser's parameter group (``SETTINGS_KEY``): TrainingState has no
-field for them.
+(synth.checkpoint) and the settings (batch size, learning rates, stride: TrainingState.settings),
+so a resumed run continues bit for bit.
 """
 from __future__ import annotations
 
@@ -75,7 +74,6 @@ from synth.networks import (
 log = logging.getLogger(__name__)
 
 NETWORK_NAMES = tuple(NETWORK_CLASSES)
-SETTINGS_KEY = "couch_train_settings"  # the optimiser parameter-group key that carries TrainSettings
 SPLITS = ("train", "test")
 
 
@@ -552,7 +550,6 @@ def deterministic(enabled: bool):
 
 def _optimiser(model: nn.Module, settings: TrainSettings) -> tuple[torch.optim.Optimizer, object | None]:
     optimiser = torch.optim.Adam(model.parameters(), lr=settings.lr)
-    optimiser.param_groups[0][SETTINGS_KEY] = settings.to_dict()
     scheduler = None
     if settings.final_lr is not None:
         scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=settings.epochs,
@@ -564,10 +561,9 @@ def _stored_settings(ckpt: Checkpoint, network: str) -> TrainSettings:
     stored = ckpt.metadata["optimisers"].get(network)
     if stored is None or ckpt.training is None or ckpt.metadata["rng"] is None:
         raise InputError(f"{ckpt.path}: not a resumable {network} checkpoint (no optimiser, training or RNG state)")
-    groups = stored["param_groups"]
-    if len(groups) != 1 or SETTINGS_KEY not in groups[0]:
-        raise InputError(f"{ckpt.path}: its optimiser state carries no training settings ({SETTINGS_KEY})")
-    settings = TrainSettings.from_dict(groups[0][SETTINGS_KEY], f"{ckpt.path} training settings")
+    if ckpt.training.settings is None:
+        raise InputError(f"{ckpt.path}: its training state carries no training settings")
+    settings = TrainSettings.from_dict(ckpt.training.settings, f"{ckpt.path} training settings")
     if settings.network != network:
         raise InputError(f"{ckpt.path}: trains {settings.network}, not {network}")
     return settings
@@ -642,7 +638,7 @@ def _run(features, out, network, config, settings, ckpt, seed, device, train, te
         set_normalisation(model, features.stats)
         model.to(device).train()
         optimiser, scheduler = _optimiser(model, settings)
-        state = TrainingState(0, settings.epochs, seed, (), 0.0, _forcing(network, config, 0))
+        state = TrainingState(0, settings.epochs, seed, (), 0.0, _forcing(network, config, 0), settings.to_dict())
     else:
         model = ckpt.networks[network].to(device).train()
         optimiser, scheduler = _optimiser(model, settings)
@@ -671,7 +667,7 @@ def _run(features, out, network, config, settings, ckpt, seed, device, train, te
         history.append(record)
         run_samples += len(train)
         state = TrainingState(epoch + 1, settings.epochs, seed, tuple(history), state.elapsed_s + seconds,
-                              _forcing(network, config, epoch + 1))
+                              _forcing(network, config, epoch + 1), settings.to_dict())
         save_checkpoint(out, {network: model}, config=config, optimisers={network: optimiser},
                         schedulers={network: scheduler} if scheduler else None, training=state,
                         provenance=features.provenance, generators={"shuffle": shuffle, "sampling": sampling})

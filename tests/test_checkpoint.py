@@ -71,7 +71,9 @@ def test_round_trip_keeps_every_tensor_and_the_metadata_bit_for_bit(tmp_path):
     nets = _networks()
     training = TrainingState(epoch=2, epochs=5, seed=7, loss_history=({"train": 0.5, "test": 0.75},
                                                                       {"train": 0.1 + 0.2, "test": 1 / 3}),
-                             elapsed_s=12.25, teacher_forcing=0.8)
+                             elapsed_s=12.25, teacher_forcing=0.8,
+                             settings={"network": "posenet", "epochs": 5, "batch_size": 32, "lr": 1e-4,
+                                       "final_lr": None, "window_stride": 60})
     first = save_checkpoint(tmp_path / "a.safetensors", nets, config=TINY, training=training, provenance=PROVENANCE)
     ckpt = load_checkpoint(first)
     assert ckpt.config == TINY and ckpt.training == training and ckpt.provenance == PROVENANCE
@@ -185,7 +187,7 @@ def test_someone_elses_safetensors_file_is_refused_as_not_ours(tmp_path):
     with pytest.raises(InputError, match=r"other\.safetensors: not a COUCH checkpoint \(a safetensors file without"):
         load_checkpoint(path)
     save_file({"weight": torch.zeros(3, 3)}, str(path), metadata={METADATA_KEY: json.dumps({"format": "x-2"})})
-    with pytest.raises(InputError, match="not a COUCH checkpoint \\(format 'x-2'; this code reads couch-checkpoint-1"):
+    with pytest.raises(InputError, match="not a COUCH checkpoint \\(format 'x-2'; this code reads couch-checkpoint-2"):
         load_checkpoint(path)
 
 

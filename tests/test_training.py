@@ -191,6 +191,7 @@ def test_resuming_after_epoch_one_of_two_equals_two_epochs_straight_bit_for_bit(
     assert cli.main([*common, "--out", str(straight), "--epochs", "2", "--small", "--seed", "9"]) == 0
     assert cli.main([*common, "--out", str(half), "--epochs", "2", "--small", "--seed", "9", "--stop-after", "1"]) == 0
     assert load_checkpoint(half).training.epoch == 1
+    assert load_checkpoint(half).training.settings == replace(TrainSettings.paper(network), epochs=2).to_dict()
     torch.manual_seed(12345)  # as a new process would have it: the run's RNG state must come from the checkpoint
     assert cli.main([*common, "--out", str(resumed), "--resume", str(half)]) == 0
     capsys.readouterr()
