@@ -49,6 +49,7 @@ EXAMPLES = {
     "dataset": "python cli.py dataset make --out out/couch-layout --sequences 12 --seed 1\n"
                "  python cli.py dataset build --from motions:out/couch-layout --out out/features\n"
                "  python cli.py dataset build --from cmu --out out/cmu-features --split-seed 3\n"
+               "  python cli.py dataset build --from motions:out/couch-layout --from cmu --out out/all-features\n"
                "  python cli.py dataset inspect out/features",
     "train": "python cli.py train posenet --data out/features --out out/train/posenet.safetensors\n"
              "  python cli.py train controlnet --data out/features --out out/train/controlnet.safetensors --epochs 20 "
@@ -192,8 +193,9 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Compute every sequence's PoseNet input blocks, ControlNet input and labels "
                                      "(OUT/<name>.npz), the train split's mean and std (OUT/stats.npz) and "
                                      "OUT/manifest.json.")
-    q.add_argument("--from", dest="from_", required=True, metavar="motions:DIR|couch:DIR|motiondata:DIR|cmu",
-                   help="motions:DIR a dataset folder (per sequence motion.npz, chair.ply, meta.json; split.json); "
+    q.add_argument("--from", dest="from_", required=True, action="append",
+                   metavar="motions:DIR|couch:DIR|motiondata:DIR|cmu",
+                   help="(repeatable: one OUT from several sources) motions:DIR a dataset folder (per sequence motion.npz, chair.ply, meta.json; split.json); "
                         "couch:DIR the COUCH dataset in its published layout; motiondata:DIR Unity MotionData clips "
                         "(*.asset) with chair meshes beside them; cmu: ../shared/data/real/cmu's 14_27 and 07_01 "
                         "with a generated stool")

@@ -40,6 +40,8 @@ build --from SOURCE --out OUT:
 - OUT/manifest.json: the sequences (frames, minutes, interaction, split, file, pairs, ContactNet
   pairs), the feature and target sizes, the layout's version and fingerprint (synth.layout), the
   source.
+``--from`` may be given several times: one OUT from every source together (names must not repeat;
+each source keeps its own split, the statistics are those of the joint train split).
 ``--split-seed S`` draws a new split (a seeded shuffle, TEST_SHARE of the sequences, at least one,
 to test) instead of DIR's split.json; the cmu source always draws one (seed 0 by default).
 
@@ -294,13 +296,35 @@ def _source(spec: str) -> tuple[list[DatasetSequence], dict | None, str]:
     raise UsageError(f"--from must be motions:DIR, couch:DIR, motiondata:DIR or cmu, not {spec!r}")
 
 
-def build_dataset(spec: str, out: Path, split_seed: int | None = None, phases: str = "starke",
+def _sources(specs: list[str], split_seed: int | None) -> tuple[list[DatasetSequence], dict, str]:
+    """Every --from source's sequences, their joint split (each source keeps its own split or draws
+    one from the seed, so adding a source never moves another's sequences between train and test)
+    and the sources' description. A sequence name given by two sources is refused: the features are
+    written by name and one would overwrite the other."""
+    if not specs:
+        raise UsageError("--from needs at least one source")
+    sequences, split, described, origin = [], {"train": [], "test": []}, [], {}
+    for spec in specs:
+        found, own_split, source = _source(spec)
+        for seq in found:
+            if seq.name in origin:
+                raise InputError(f"sequence {seq.name!r} comes from both {origin[seq.name]} and {source}: "
+                                 "rename one, the features are written by sequence name")
+            origin[seq.name] = source
+        if own_split is None or split_seed is not None:
+            own_split = draw_split([s.name for s in found], 0 if split_seed is None else split_seed)
+        for name in ("train", "test"):
+            split[name] += own_split[name]
+        sequences += found
+        described.append(source)
+    return sequences, split, " + ".join(described)
+
+
+def build_dataset(spec: str | list[str], out: Path, split_seed: int | None = None, phases: str = "starke",
                   log=sys.stderr) -> dict:
-    """Build OUT from --from ``spec`` (module docstring); returns the manifest."""
-    sequences, split, source = _source(spec)
+    """Build OUT from one --from ``spec`` or several (module docstring); returns the manifest."""
+    sequences, split, source = _sources([spec] if isinstance(spec, str) else list(spec), split_seed)
     names = [s.name for s in sequences]
-    if split is None or split_seed is not None:
-        split = draw_split(names, 0 if split_seed is None else split_seed)
     unsplit = sorted(set(names) - set(split["train"]) - set(split["test"]))
     in_split = set(split["train"]) | set(split["test"])
     sequences = [s for s in sequences if s.name in in_split]

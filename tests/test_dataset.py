@@ -254,6 +254,32 @@ def test_load_motion_reads_a_sequence_motion_as_a_plain_motion(layout_dir):
     assert motion.frame_count == layout_dir[1][0].motion.frame_count
 
 
+def test_several_sources_build_one_folder_each_keeping_its_split_and_repeated_names_are_refused(
+        layout_dir, tmp_path, capsys):
+    made = tmp_path / "made"
+    assert cli.main(["dataset", "make", "--out", str(made), "--sequences", "2", "--seed", "4"]) == 0
+    from ingest.dataset_files import read_split
+
+    made_split = read_split(made)
+    out = tmp_path / "both"
+    assert cli.main(["dataset", "build", "--from", f"motions:{layout_dir[0]}", "--from", f"motions:{made}",
+                     "--out", str(out)]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    names = [r["name"] for r in manifest["sequences"]]
+    assert names[:3] == ["sit_a", "sit_b", "sit_c"] and len(names) == 5
+    assert manifest["split"] == {"train": ["sit_a", "sit_b", *made_split["train"]],
+                                 "test": ["sit_c", *made_split["test"]]}
+    assert str(layout_dir[0]) in manifest["source"] and str(made) in manifest["source"]
+    stats = np.load(out / "stats.npz")
+    one = np.load(tmp_path / "one" / "stats.npz") if cli.main(
+        ["dataset", "build", "--from", f"motions:{layout_dir[0]}", "--out", str(tmp_path / "one")]) == 0 else None
+    assert int(stats["train_frames"]) > int(one["train_frames"])  # the joint train split's statistics
+    capsys.readouterr()
+    assert cli.main(["dataset", "build", "--from", f"motions:{layout_dir[0]}", "--from", f"motions:{layout_dir[0]}",
+                     "--out", str(tmp_path / "twice")]) == 2
+    assert "sequence 'sit_a' comes from both" in capsys.readouterr().err
+
+
 def test_split_seed_draws_a_reproducible_split_instead_of_the_folders(layout_dir, tmp_path):
     from jobs.dataset import draw_split
 
