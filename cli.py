@@ -188,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", required=True, type=Path, metavar="DIR", help="the dataset folder to write")
     q.add_argument("--sequences", required=True, type=int, metavar="N", help="how many sequences")
     q.add_argument("--seed", type=int, default=0, metavar="S", help="reproduces the sequences and the split (default 0)")
+    q.add_argument("--prefix", default="", metavar="P",
+                   help="put before every sequence name, so that makes of several seeds can be built together")
     q = steps.add_parser("build", formatter_class=_formatter,
                          help="per sequence the PoseNet and ControlNet inputs, train-split statistics and a manifest",
                          description="Compute every sequence's PoseNet input blocks, ControlNet input and labels "

@@ -67,6 +67,7 @@ from fusion.align import RigidTransform
 from ingest.dataset_files import (
     INTERACTION_TYPES,
     DatasetSequence,
+    check_name,
     list_sequences,
     read_sequence,
     read_split,
@@ -211,17 +212,20 @@ def cmu_sequences(cmu_dir: Path = CMU_DIR) -> list[DatasetSequence]:
 
 
 # ---- procedural sequences ---------------------------------------------------------------------------
-def make_dataset(out: Path, sequences: int, seed: int = 0) -> dict:
+def make_dataset(out: Path, sequences: int, seed: int = 0, prefix: str = "") -> dict:
     """``sequences`` procedural human-chair interactions (sim.interactions, table 1's shares, each type
     at least once from 6 on) written into the dataset layout under ``out``, with a split drawn by
-    draw_split(seed). Returns a summary (names, counts per type, frames, split)."""
+    draw_split(seed). Sequences are named ``<prefix><type>_<index>``: a prefix keeps the makes of
+    several seeds apart when one build reads them all. Returns a summary (names, counts per type,
+    frames, split)."""
     from sim.interactions import generate_interactions
 
     if sequences < 1:
         raise UsageError(f"--sequences must be at least 1, not {sequences}")
+    check_name(f"{prefix}x")  # a prefix that would make a bad folder name is refused before any work
     names, counts, frames = [], {}, 0
     for k, item in enumerate(generate_interactions(sequences, seed)):
-        name = f"{item.kind}_{k:04d}"
+        name = f"{prefix}{item.kind}_{k:04d}"
         vertices, triangles = chair_mesh(item.chair)
         meta = {"interaction": item.kind, "source": "sim.interactions", "seed": int(item.seed),
                 "chair": {key: (value if not isinstance(value, np.generic) else value.item())
@@ -486,7 +490,7 @@ def inspect_dataset(root: Path, png: Path | None = None) -> dict:
 
 def run(args) -> int:
     if args.dataset_command == "make":
-        print(json.dumps(make_dataset(args.out, args.sequences, args.seed)))
+        print(json.dumps(make_dataset(args.out, args.sequences, args.seed, args.prefix)))
         return 0
     if args.dataset_command == "build":
         manifest = build_dataset(args.from_, args.out, args.split_seed, args.phases)

@@ -306,3 +306,17 @@ def test_dataset_make_writes_every_interaction_type_into_the_layout_with_a_split
     touching = [read_sequence(out, n) for n in names if read_sequence(out, n).interaction == "both_hands"][0]
     assert touching.hand_contacts.any(axis=0).all()  # both hands touch the chair
     assert cli.main(["dataset", "make", "--out", str(tmp_path / "none"), "--sequences", "0"]) == 2
+
+
+def test_dataset_make_prefix_names_every_sequence_and_keeps_the_seeds_split(tmp_path, capsys):
+    from ingest.dataset_files import list_sequences, read_split
+
+    plain, prefixed = tmp_path / "plain", tmp_path / "prefixed"
+    assert cli.main(["dataset", "make", "--out", str(plain), "--sequences", "2", "--seed", "4"]) == 0
+    assert cli.main(["dataset", "make", "--out", str(prefixed), "--sequences", "2", "--seed", "4",
+                     "--prefix", "s4_"]) == 0
+    assert list_sequences(prefixed) == [f"s4_{n}" for n in list_sequences(plain)]
+    assert read_split(prefixed) == {k: [f"s4_{n}" for n in v] for k, v in read_split(plain).items()}
+    capsys.readouterr()
+    assert cli.main(["dataset", "make", "--out", str(tmp_path / "bad"), "--sequences", "2", "--prefix", "a/b"]) == 2
+    assert "must be letters, digits" in capsys.readouterr().err and not (tmp_path / "bad").exists()
