@@ -57,7 +57,9 @@ EXAMPLES = {
              "  python cli.py train contactnet --data out/features --out /tmp/contactnet.safetensors --small --epochs 2\n"
              "  python cli.py train posenet --data out/features --out out/train/posenet.safetensors "
              "--resume out/train/posenet.safetensors",
-    "model": "python cli.py model info out/train/posenet.safetensors\n  python cli.py model info",
+    "model": "python cli.py model info out/train/posenet.safetensors\n  python cli.py model info\n"
+             "  python cli.py model pack --contactnet out/train/contactnet.safetensors --controlnet "
+             "out/train/controlnet.safetensors --posenet out/train/posenet.safetensors --out out/couch.safetensors",
     "demo": "python cli.py demo\n  python cli.py demo --out /tmp/demo.mcap",
 }
 
@@ -232,7 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stop-after", type=int, metavar="N", help="stop after N epochs of this call (resumable)")
     p.add_argument("--threads", type=int, metavar="N", help="torch CPU threads (default torch's: the cores)")
 
-    p = job("model", "The COUCH networks' checkpoints: what one holds.")
+    p = job("model", "The COUCH networks' checkpoints: what one holds; one file from several runs.")
     steps = p.add_subparsers(dest="model_command", metavar="STEP", required=True)
     q = steps.add_parser("info", formatter_class=_formatter,
                          help="a checkpoint's networks, layers, sizes, layout version and training as JSON",
@@ -241,6 +243,16 @@ def build_parser() -> argparse.ArgumentParser:
                                      "count, and the feature layout version, training data, epochs and time. "
                                      "Without CKPT: the shipped model (jobs.model.SHIPPED_MODEL).")
     q.add_argument("ckpt", nargs="?", type=Path, metavar="CKPT", help="a checkpoint (default: the shipped model)")
+    q = steps.add_parser("pack", formatter_class=_formatter,
+                         help="one file from the networks of several training runs (how the shipped model is made)",
+                         description="Write each given network's weights and normalisation into OUT, without "
+                                     "optimiser or RNG state, recording per network the run it came from (its "
+                                     "epochs, losses, settings, data and checkpoint sha256).")
+    for name in ("contactnet", "controlnet", "posenet"):
+        q.add_argument(f"--{name}", type=Path, metavar="CKPT", help=f"the {name} run's checkpoint (`train {name}`)")
+    q.add_argument("--out", required=True, type=Path, metavar="OUT", help="the file to write")
+    q.add_argument("--dtype", choices=("float16", "float32"), default="float16",
+                   help="storage of the weights (default float16; the statistics stay float32)")
 
     p = job("demo", "Replay every shipped device stream through its real transport, record them at once into a session, "
                     "inspect it; then fuse a simulated human-chair capture (out/demo-fusion) and score it against its truth.")

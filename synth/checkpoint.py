@@ -13,7 +13,9 @@ A file holds:
   version and fingerprint, the networks present, the storage dtype, the data's provenance, the
   training state (epoch, epochs planned, seed, loss history, elapsed seconds, scheduled-sampling
   state, the training settings), the optimisers' non-tensor state (param_groups: lr, betas, ...), the schedulers' state and
-  the python and numpy RNG states. One metadata key, not several: safetensors writes its metadata
+  the python and numpy RNG states, and ``runs``: for a file assembled from several training runs (a
+  shipped set, `cli.py model pack`), per network the final state, data and checkpoint sha256 of the
+  run it came from. One metadata key, not several: safetensors writes its metadata
   keys in no fixed order, and one key keeps a saved file byte for byte reproducible.
 
 A checkpoint of another layout version or fingerprint, a file that is not ours, missing or extra
@@ -160,6 +162,38 @@ class DatasetProvenance:
         return cls(**data)
 
 
+@dataclass(frozen=True)
+class NetworkRun:
+    """How one network of an assembled file was trained: the final TrainingState of its run, the
+    features it read and the sha256 of the run's checkpoint file."""
+
+    training: TrainingState
+    provenance: DatasetProvenance | None
+    checkpoint_sha256: str
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.training, TrainingState):
+            raise UsageError(f"NetworkRun.training must be a TrainingState, not {type(self.training).__name__}")
+        if self.provenance is not None and not isinstance(self.provenance, DatasetProvenance):
+            raise UsageError(f"NetworkRun.provenance must be a DatasetProvenance or None, not {self.provenance!r}")
+        if not isinstance(self.checkpoint_sha256, str) or not _SHA256.fullmatch(self.checkpoint_sha256):
+            raise UsageError(f"NetworkRun.checkpoint_sha256 must be 64 lowercase hex digits, "
+                             f"not {self.checkpoint_sha256!r}")
+
+    def to_dict(self) -> dict:
+        return {"training": self.training.to_dict(),
+                "provenance": self.provenance.to_dict() if self.provenance is not None else None,
+                "checkpoint_sha256": self.checkpoint_sha256}
+
+    @classmethod
+    def from_dict(cls, data: Mapping, where: str = "run") -> NetworkRun:
+        _strict_keys(cls, data, where)
+        provenance = data["provenance"]
+        return cls(TrainingState.from_dict(data["training"], f"{where} training"),
+                   DatasetProvenance.from_dict(provenance, f"{where} provenance") if provenance is not None else None,
+                   data["checkpoint_sha256"])
+
+
 def file_sha256(path: str | Path) -> str:
     """The sha256 of a file's bytes (a dataset's stats.npz, for ``DatasetProvenance``)."""
     path = Path(path)
@@ -286,13 +320,14 @@ def save_checkpoint(path: str | Path, networks, *, config: CouchConfig,
                     schedulers: Mapping[str, object] | None = None,
                     training: TrainingState | None = None, provenance: DatasetProvenance | None = None,
                     generators: Mapping[str, torch.Generator | np.random.Generator] | None = None,
-                    dtype: str = "float32") -> Path:
+                    dtype: str = "float32", runs: Mapping[str, NetworkRun] | None = None) -> Path:
     """Write ``networks`` ({name: module} or a CouchNetworks) and their state to ``path`` atomically.
 
     ``optimisers`` and ``schedulers`` are keyed by network name. With ``training`` (a resumable run)
     the global python, numpy and torch (and CUDA) RNG states are stored too, with ``generators``
     ({name: torch or numpy generator}) the run's own; ``Checkpoint.restore`` puts them back.
     ``dtype="float16"`` stores the parameters in half precision (a shipped model; no training state).
+    ``runs`` ({name: NetworkRun}) records where each network of an assembled file was trained.
     """
     path = Path(path)
     if not isinstance(config, CouchConfig):
@@ -303,6 +338,8 @@ def save_checkpoint(path: str | Path, networks, *, config: CouchConfig,
         raise UsageError(f"training must be a TrainingState, not {type(training).__name__}")
     if provenance is not None and not isinstance(provenance, DatasetProvenance):
         raise UsageError(f"provenance must be a DatasetProvenance, not {type(provenance).__name__}")
+    if runs is not None and not all(isinstance(r, NetworkRun) for r in runs.values()):
+        raise UsageError("runs must map network names to NetworkRun")
     if generators and training is None:
         raise UsageError("generators are stored with a training state only (a resumable run)")
     modules = _as_dict(networks)
@@ -310,7 +347,7 @@ def save_checkpoint(path: str | Path, networks, *, config: CouchConfig,
     if provenance is not None and provenance.layout_version != layouts.version:
         raise UsageError(f"the training data is laid out as {provenance.layout_version}, the networks as "
                          f"{layouts.version}")
-    for what, given in (("optimisers", optimisers), ("schedulers", schedulers)):
+    for what, given in (("optimisers", optimisers), ("schedulers", schedulers), ("runs", runs)):
         extra = sorted(set(given or {}) - set(modules))
         if extra:
             raise UsageError(f"{what} for networks not saved: {', '.join(extra)} (saved: {', '.join(modules)})")
@@ -335,6 +372,7 @@ def save_checkpoint(path: str | Path, networks, *, config: CouchConfig,
         "optimisers": stored_optimisers,
         "schedulers": stored_schedulers,
         "rng": _rng_state(tensors, generators) if training is not None else None,
+        "runs": {name: run.to_dict() for name, run in (runs or {}).items()},
     }
     data = safetensors_bytes(tensors, metadata={METADATA_KEY: json.dumps(meta)})
     with atomic_output(path, "wb") as handle:
@@ -358,6 +396,7 @@ class Checkpoint:
     training: TrainingState | None
     provenance: DatasetProvenance | None
     metadata: dict
+    runs: dict[str, NetworkRun] = field(default_factory=dict)
     _tensors: dict[str, torch.Tensor] = field(repr=False, default_factory=dict)
 
     def restore(self, *, optimisers: Mapping[str, torch.optim.Optimizer] | None = None,
@@ -464,7 +503,7 @@ def _parse_metadata(path: Path, header: dict[str, str] | None) -> dict:
     if tag != FORMAT:
         raise InputError(f"{path}: not a COUCH checkpoint (format {tag!r}; this code reads {FORMAT})")
     need = ("networks", "config", "layout_version", "layout_fingerprint", "dtype", "provenance", "training",
-            "optimisers", "schedulers", "rng")
+            "optimisers", "schedulers", "rng", "runs")
     lacks = [k for k in need if k not in meta]
     if lacks:
         raise InputError(f"{path}: its checkpoint metadata lacks {', '.join(lacks)}")
@@ -495,8 +534,11 @@ def load_checkpoint(path: str | Path, *, networks: tuple[str, ...] | list[str] |
         training = TrainingState.from_dict(meta["training"], f"{path} training") if meta["training"] else None
         provenance = (DatasetProvenance.from_dict(meta["provenance"], f"{path} provenance")
                       if meta["provenance"] else None)
+        if not isinstance(meta["runs"], dict):
+            raise UsageError(f"runs must be a JSON object, not {meta['runs']!r}")
+        runs = {name: NetworkRun.from_dict(run, f"{path} run of {name}") for name, run in meta["runs"].items()}
     except (UsageError, TypeError) as error:
-        raise InputError(f"{path}: its training state or provenance does not parse: {error}") from None
+        raise InputError(f"{path}: its training state, provenance or runs do not parse: {error}") from None
 
     present = meta["networks"]
     if not isinstance(present, list) or not present or any(n not in NETWORK_CLASSES for n in present):
@@ -528,7 +570,10 @@ def load_checkpoint(path: str | Path, *, networks: tuple[str, ...] | list[str] |
         module.load_state_dict(state, strict=True)
         built[name] = module.eval()
     rest = {k: v for k, v in tensors.items() if k.startswith(("optim/", "rng/"))}
-    return Checkpoint(path, config, built, version, fingerprint, meta["dtype"], training, provenance, meta, rest)
+    if any(name not in present for name in runs):
+        raise InputError(f"{path}: runs recorded for {', '.join(sorted(set(runs) - set(present)))}, "
+                         "networks it does not hold")
+    return Checkpoint(path, config, built, version, fingerprint, meta["dtype"], training, provenance, meta, runs, rest)
 
 
 def _expected_names(path: Path, meta: dict, present: list[str]) -> set[str]:
@@ -559,3 +604,39 @@ def _few(names: list[str]) -> str:
     if not names:
         return "none"
     return ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
+
+
+# ---- assembling one file from several runs ---------------------------------------------------------
+def pack_networks(sources: Mapping[str, str | Path], out: str | Path, *, dtype: str = "float16") -> Path:
+    """One file holding each network of ``sources`` ({network: checkpoint path}) with its weights
+    and normalisation, no optimiser or RNG state, and per network the run it came from
+    (``NetworkRun``: the run's final training state and data, its file's sha256); an assembled
+    source passes its own run on. The sources must share the feature layout (they run together);
+    each network keeps its own config. ``dtype`` as in save_checkpoint (float16: a shipped set)."""
+    if not sources:
+        raise UsageError("pack_networks needs at least one network's checkpoint")
+    unknown = sorted(set(sources) - set(NETWORK_CLASSES))
+    if unknown:
+        raise UsageError(f"unknown networks {', '.join(unknown)} (known: {', '.join(NETWORK_CLASSES)})")
+    loaded: dict[str, Checkpoint] = {}
+    modules: dict[str, nn.Module] = {}
+    runs: dict[str, NetworkRun] = {}
+    for name, source in sources.items():
+        source = Path(source)
+        ckpt = load_checkpoint(source, networks=[name])
+        if name in ckpt.runs:
+            runs[name] = ckpt.runs[name]
+        elif ckpt.training is not None and ckpt.metadata["networks"] == [name]:
+            runs[name] = NetworkRun(ckpt.training, ckpt.provenance, file_sha256(source))
+        else:
+            raise InputError(f"{source}: holds no training run of {name} to record (a run's checkpoint, "
+                             "from `cli.py train`, or a packed file)")
+        loaded[name], modules[name] = ckpt, ckpt.networks[name]
+    first = next(iter(loaded.values()))
+    for name, ckpt in loaded.items():
+        if (ckpt.layout_version, ckpt.layout_fingerprint) != (first.layout_version, first.layout_fingerprint):
+            raise InputError(f"{ckpt.path} ({name}) is laid out as {ckpt.layout_version}, {first.path} as "
+                             f"{first.layout_version}: networks that run together must share the feature layout")
+    parts = {name: getattr(loaded[name].config if name in loaded else first.config, name) for name in NETWORK_CLASSES}
+    config = CouchConfig(**parts, phases=first.config.phases)
+    return save_checkpoint(out, modules, config=config, dtype=dtype, runs=runs)

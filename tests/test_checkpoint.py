@@ -18,9 +18,11 @@ from synth.checkpoint import (
     FORMAT,
     METADATA_KEY,
     DatasetProvenance,
+    NetworkRun,
     TrainingState,
     file_sha256,
     load_checkpoint,
+    pack_networks,
     save_checkpoint,
 )
 from synth.networks import (
@@ -277,3 +279,57 @@ def test_model_info_without_a_shipped_model_says_so_and_exits_2(tmp_path, monkey
 
 def test_shipped_model_path_is_the_data_models_file():
     assert jobs.model.SHIPPED_MODEL == cli.ROOT / "data" / "models" / "couch-default.safetensors"
+
+
+# ---- model pack ----------------------------------------------------------------------------------
+def _run_file(tmp_path, name, seed, epochs, source):
+    nets = _networks(seed)
+    provenance = DatasetProvenance(source, TINY.layouts().version, f"{seed:02d}" * 32, 9, 3, 1234)
+    training = TrainingState(epochs, epochs, seed, tuple({"train_loss": 1.0 / (e + 1)} for e in range(epochs)),
+                             elapsed_s=10.0 * epochs, settings={"network": name, "epochs": epochs})
+    path = save_checkpoint(tmp_path / f"{name}.safetensors", {name: getattr(nets, name)}, config=TINY,
+                           training=training, provenance=provenance)
+    return path, nets, training, provenance
+
+
+def test_pack_joins_three_runs_in_half_precision_recording_each_run(tmp_path, capsys):
+    files = {name: _run_file(tmp_path, name, seed, epochs, f"data {name}")
+             for name, seed, epochs in (("contactnet", 1, 4), ("controlnet", 2, 3), ("posenet", 3, 2))}
+    out = tmp_path / "shipped.safetensors"
+    args = ["model", "pack", "--out", str(out)]
+    for name, (path, *_rest) in files.items():
+        args += [f"--{name}", str(path)]
+    assert cli.main(args) == 0
+    assert json.loads(capsys.readouterr().out)["networks"] == ["contactnet", "controlnet", "posenet"]
+    packed = load_checkpoint(out)
+    assert packed.dtype == "float16" and packed.training is None and packed.metadata["optimisers"] == {}
+    for name, (path, nets, training, provenance) in files.items():
+        assert packed.runs[name] == NetworkRun(training, provenance, file_sha256(path))
+        for key, value in getattr(nets, name).state_dict().items():
+            stored = packed.networks[name].state_dict()[key]
+            if key.endswith(("_mean", "_std")):
+                assert torch.equal(stored, value), key  # the statistics stay float32
+            else:
+                assert torch.equal(stored, value.half().float()), key
+    # a packed file passes its runs on, and model info shows each network's own
+    again = pack_networks({"posenet": out}, tmp_path / "again.safetensors", dtype="float32")
+    assert load_checkpoint(again).runs == {"posenet": packed.runs["posenet"]}
+    assert cli.main(["model", "info", str(out)]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["networks"]["controlnet"]["training"]["epoch"] == 3
+    assert info["networks"]["posenet"]["training"]["data"]["source"] == "data posenet"
+
+
+def test_pack_refuses_a_file_without_a_run_of_the_network_and_other_layouts(tmp_path, capsys):
+    bare = save_checkpoint(tmp_path / "bare.safetensors", _networks(), config=TINY)
+    with pytest.raises(InputError, match="holds no training run of posenet"):
+        pack_networks({"posenet": bare}, tmp_path / "x.safetensors")
+    ramp = CouchConfig(TINY.contactnet, TINY.controlnet, TINY.posenet, phases="ramp")
+    nets = build_networks(ramp, seed=0)
+    other = save_checkpoint(tmp_path / "ramp.safetensors", {"posenet": nets.posenet}, config=ramp,
+                            training=TrainingState(1, 1, 0))
+    path, *_ = _run_file(tmp_path, "controlnet", 1, 1, "d")
+    with pytest.raises(InputError, match="must share the feature layout"):
+        pack_networks({"controlnet": path, "posenet": other}, tmp_path / "x.safetensors")
+    assert cli.main(["model", "pack", "--out", str(tmp_path / "y.safetensors")]) == 2
+    assert "at least one of --contactnet" in capsys.readouterr().err
