@@ -393,7 +393,9 @@ class ExpertLinear(nn.Module):
     Computed as y_b = sum_k alpha_bk (x_b W_k + c_k), the same sum in another order: every expert
     runs as one batched matmul and only (K x B x out) outputs are blended. Building each sample's
     W_b instead writes B x in x out weights per layer and was 8.6x slower to train at batch 32 on
-    2 CPU cores; at batch 1 both read every expert once and cost the same.
+    2 CPU cores. Without gradients (inference) the experts are read from one (in x K*out) copy
+    made once per weight version: a single matrix product streams them, which at batch 1 on one
+    thread is the blend's whole cost (memory-bound: every expert weight is read once per frame).
     """
 
     def __init__(self, in_size: int, out_size: int, experts: int) -> None:
@@ -412,8 +414,24 @@ class ExpertLinear(nn.Module):
 
     def forward(self, x: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
         """x (B x in), alpha (B x K) -> (B x out)."""
-        per_expert = torch.matmul(x.unsqueeze(0), self.weight)  # (K x B x out): x_b W_k
-        return torch.einsum("bk,kbo->bo", alpha, per_expert) + alpha @ self.bias
+        if torch.is_grad_enabled() and self.weight.requires_grad:
+            per_expert = torch.matmul(x.unsqueeze(0), self.weight)  # (K x B x out): x_b W_k
+            return torch.einsum("bk,kbo->bo", alpha, per_expert) + alpha @ self.bias
+        experts, _, out = self.weight.shape
+        per_expert = (x @ self._packed_weight()).view(x.shape[0], experts, out)  # (B x K x out)
+        return torch.einsum("bk,bko->bo", alpha, per_expert) + alpha @ self.bias
+
+    def _packed_weight(self) -> torch.Tensor:
+        """(in x K*out): column k*out + o is expert k's output o; rebuilt when the weight changes
+        (an optimiser step, a loaded state, a move to another device or dtype)."""
+        w = self.weight
+        key = (w._version, w.data_ptr(), w.device, w.dtype)
+        cached = getattr(self, "_packed", None)
+        if cached is None or cached[0] != key:
+            with torch.no_grad():
+                packed = w.detach().permute(1, 0, 2).reshape(w.shape[1], -1).contiguous()
+            self._packed = cached = (key, packed)
+        return cached[1]
 
 
 class _ExpertMLP(nn.Module):

@@ -24,6 +24,7 @@ from synth.networks import (
     ControlNet,
     ControlNetConfig,
     CouchConfig,
+    ExpertLinear,
     PoseNet,
     PoseNetConfig,
     build_networks,
@@ -261,6 +262,24 @@ def test_expert_blending_equals_a_per_sample_sum_of_expert_weights():
     assert torch.allclose(out.prediction, torch.stack(blended), atol=1e-5)
     assert not torch.allclose(out.prediction, torch.stack(mixed_outputs), atol=1e-3)
     assert torch.allclose(out.expert_weights, alpha)
+
+
+def test_expert_layer_without_gradients_equals_the_training_path_and_follows_weight_updates():
+    torch.manual_seed(4)
+    layer = ExpertLinear(6, 5, 3)
+    x, alpha = torch.randn(4, 6), torch.softmax(torch.randn(4, 3), -1)
+    trained = layer(x, alpha)
+    with torch.no_grad():
+        packed = layer(x, alpha)
+    torch.testing.assert_close(packed, trained.detach(), rtol=1e-6, atol=1e-6)
+    with torch.no_grad():
+        layer.weight.add_(1.0)  # an optimiser step changes the weight in place: the packed copy must follow
+        after = layer(x, alpha)
+    torch.testing.assert_close(after, layer(x, alpha).detach(), rtol=1e-6, atol=1e-6)
+    assert not torch.allclose(after, packed)
+    layer.load_state_dict({k: torch.zeros_like(v) for k, v in layer.state_dict().items()})
+    with torch.inference_mode():
+        assert torch.count_nonzero(layer(x, alpha)) == 0  # a loaded state too
 
 
 def test_contactnet_loss_is_reconstruction_plus_weighted_kl_of_the_posterior(paper):
