@@ -10,7 +10,8 @@ scales that to the COUCH dataset's 3 hours at 30 fps (324,000 pairs, 5,400 windo
 paper's 150 epochs (ContactNet: no projection, its pair count depends on the seated segments).
 Inference (issue 12's target): PoseNet frames per second at batch 1 on one CPU thread
 (torch.set_num_threads(1), inference mode, eval: the input normalised, the network, the output
-denormalised), target >= 500. With CUDA present, the same on the GPU. Usage: python
+denormalised), target >= 500; beside it batch 8 (eight sequences synthesised at once: frames of
+all of them per second), where the experts' weights read per step serve eight frames. With CUDA present, the same on the GPU. Usage: python
 benchmarks/train.py [--steps 100] [--controlnet-steps 10] [--frames 2000] [--threads N]
 """
 from __future__ import annotations
@@ -88,14 +89,15 @@ def training_speed(network: str, config: CouchConfig, device: torch.device, step
 
 
 @torch.inference_mode()
-def posenet_inference(config: CouchConfig, device: torch.device, frames: int) -> dict:
-    """Frames per second of one PoseNet frame at batch 1: normalise, predict, denormalise."""
+def posenet_inference(config: CouchConfig, device: torch.device, frames: int, batch: int = 1) -> dict:
+    """Frames per second of PoseNet steps at ``batch`` (1: one sequence; more: that many sequences
+    synthesised at once, each step giving ``batch`` frames): normalise, predict, denormalise."""
     torch.manual_seed(0)
     layouts = config.layouts()
     model = NETWORK_CLASSES["posenet"](config.posenet, layouts).to(device).eval()
     generator = torch.Generator().manual_seed(3)
-    x = torch.randn(64, 1, layouts.posenet_input.total, generator=generator).to(device)
-    g = torch.randn(64, 1, layouts.gating_input.total, generator=generator).to(device)
+    x = torch.randn(64, batch, layouts.posenet_input.total, generator=generator).to(device)
+    g = torch.randn(64, batch, layouts.gating_input.total, generator=generator).to(device)
 
     def frame(i: int) -> torch.Tensor:
         out = model(model.normalise_input(x[i % 64]), model.normalise_gating(g[i % 64]))
@@ -113,8 +115,8 @@ def posenet_inference(config: CouchConfig, device: torch.device, frames: int) ->
         times.append(time.perf_counter() - t0)
     seconds = time.perf_counter() - start
     times.sort()
-    fps = frames / seconds
-    return {"frames": frames, "frames_per_s": round(fps, 1), "p50_ms": round(times[len(times) // 2] * 1e3, 3),
+    fps = frames * batch / seconds
+    return {"batch": batch, "frames": frames * batch, "frames_per_s": round(fps, 1), "p50_ms": round(times[len(times) // 2] * 1e3, 3),
             "p99_ms": round(times[int(len(times) * 0.99)] * 1e3, 3), "target_fps": INFERENCE_TARGET_FPS,
             "meets_target": fps >= INFERENCE_TARGET_FPS}
 
@@ -146,7 +148,9 @@ def main() -> None:
         result[device.type] = {"torch_threads": threads,
                                "training": training,
                                "posenet_inference_batch1" + ("_1_thread" if device.type == "cpu" else ""):
-                                   posenet_inference(config, device, args.frames)}
+                                   posenet_inference(config, device, args.frames),
+                               "posenet_inference_batch8" + ("_1_thread" if device.type == "cpu" else ""):
+                                   posenet_inference(config, device, max(args.frames // 8, 10), batch=8)}
     torch.set_num_threads(threads)
     result["meets_target"] = result["cpu"]["posenet_inference_batch1_1_thread"]["meets_target"]
     result.update(cpus=cores, machine=platform.machine(), processor=platform.processor() or None,

@@ -423,9 +423,10 @@ class ExpertLinear(nn.Module):
 
     def _packed_weight(self) -> torch.Tensor:
         """(in x K*out): column k*out + o is expert k's output o; rebuilt when the weight changes
-        (an optimiser step, a loaded state, a move to another device or dtype)."""
+        (an optimiser step, a loaded state, a move to another device or dtype). A weight made under
+        torch.inference_mode has no version counter: it is keyed by its storage alone."""
         w = self.weight
-        key = (w._version, w.data_ptr(), w.device, w.dtype)
+        key = (None if w.is_inference() else w._version, w.data_ptr(), w.device, w.dtype)
         cached = getattr(self, "_packed", None)
         if cached is None or cached[0] != key:
             with torch.no_grad():
