@@ -227,6 +227,42 @@ class CouchFeatures:
         return out
 
 
+@dataclass(frozen=True)
+class TakeQuantities:
+    """Per frame of a take at 30 fps, in the scene, what its features are built from (everything but
+    the sensors and the root-frame transforms): motion, the 30 fps Motion (resampled: whether it had
+    to be); labels (T, 5) in synth.labels.LABELS order; hand_contacts (T, 2) bool and hand_targets
+    (T, 2, 3) chair frame (NaN: none), right then left; hand_targets_scene (T, 2, 3) the same in the
+    scene (zero where none); joints (T, 24, 3); root_position (T, 3) on the ground, root_facing (T, 3)
+    level unit, root_rotation (T, 3, 3) root -> scene; joint_forward, joint_up (T, 22, 3) the body
+    joints' axes and joint_velocity (T, 22, 3) m/s; seated (T,) bool; styles (T, 3); goal_position,
+    goal_direction, goal_actions (T, 3); local_phases (T, 2, W) the hands'."""
+
+    motion: Motion
+    resampled: bool
+    labels: np.ndarray
+    hand_contacts: np.ndarray
+    hand_targets: np.ndarray
+    hand_targets_scene: np.ndarray
+    joints: np.ndarray
+    root_position: np.ndarray
+    root_facing: np.ndarray
+    root_rotation: np.ndarray
+    joint_forward: np.ndarray
+    joint_up: np.ndarray
+    joint_velocity: np.ndarray
+    seated: np.ndarray
+    styles: np.ndarray
+    goal_position: np.ndarray
+    goal_direction: np.ndarray
+    goal_actions: np.ndarray
+    local_phases: np.ndarray
+
+    @property
+    def frame_count(self) -> int:
+        return len(self.root_position)
+
+
 # ---- roots ----------------------------------------------------------------------------------------------
 def character_roots(joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(T, 24, 3) scene joints -> (root positions (T, 3) on the ground z = 0, facing (T, 3) unit, level).
@@ -440,56 +476,71 @@ class FeatureExtractor:
         return flags, np.asarray(contacts, bool), np.asarray(targets, dtype=np.float64)
 
     # ---- the features ----
+    def take_quantities(self, motion: Motion, *, hand_contacts=None, hand_targets=None) -> TakeQuantities:
+        """The per-frame scene quantities every block of ``motion`` is built from (TakeQuantities;
+        arguments as ``features``): the run time (synth.rollout) starts from the same ones."""
+        m, resampled = self._motion(motion)
+        flags, contacts, targets = self._hands(motion, m, resampled, hand_contacts, hand_targets)
+        fps = float(SERIES_FPS)
+        joints = m.joints  # (T, 24, 3) scene
+        root, forward = character_roots(joints)
+        nj = len(BODY_JOINTS)
+        global_rot = forward_kinematics(Skeleton(np.zeros((JOINT_COUNT, 3))), m.smpl_poses).rotations[:, :nj]
+        seated = flags[:, LABELS.index("pelvis")].astype(bool)
+        style = styles(seated, ground_speed(root, fps), self.settings.walk_speed_m_s)
+        goal_pos, goal_dir, goal_act = goals(self.chair, seated, style, root, forward)
+        has_target = np.all(np.isfinite(targets), axis=-1)  # (T, 2)
+        return TakeQuantities(
+            motion=m, resampled=resampled, labels=flags, hand_contacts=contacts, hand_targets=targets,
+            hand_targets_scene=self.chair.to_scene(np.where(has_target[..., None], targets, 0.0)),
+            joints=joints, root_position=root, root_facing=forward, root_rotation=root_rotations(forward),
+            joint_forward=np.ascontiguousarray(global_rot[..., BODY_FORWARD_COLUMN]),
+            joint_up=np.ascontiguousarray(global_rot[..., BODY_UP_COLUMN]),
+            # central inside, one-sided at the ends
+            joint_velocity=np.gradient(joints[:, :nj], 1.0 / fps, axis=0),
+            seated=seated, styles=style, goal_position=goal_pos, goal_direction=goal_dir, goal_actions=goal_act,
+            local_phases=self._phases(contacts, seated))
+
     def features(self, motion: Motion, *, hand_contacts=None, hand_targets=None) -> CouchFeatures:
         """The features of every frame of ``motion`` (module docstring). hand_contacts (T, 2) bool and
         hand_targets (T, 2, 3) chair frame (NaN: no target), right then left, per frame of ``motion``
         as given; both None: from synth.labels.interaction_labels."""
-        m, resampled = self._motion(motion)
-        flags, contacts, targets = self._hands(motion, m, resampled, hand_contacts, hand_targets)
+        q = self.take_quantities(motion, hand_contacts=hand_contacts, hand_targets=hand_targets)
+        m = q.motion
         t = m.frame_count
-        fps = float(SERIES_FPS)
         keys = key_frames(t)  # (T, 13)
-
-        joints = m.joints  # (T, 24, 3) scene
-        root, forward = character_roots(joints)
-        rot = root_rotations(forward)
+        joints, root, forward, rot = q.joints, q.root_position, q.root_facing, q.root_rotation
         yaw = np.arctan2(forward[:, 1], forward[:, 0])
         nj = len(BODY_JOINTS)
 
         # J: the body joints and their axes in the current root frame
-        global_rot = forward_kinematics(Skeleton(np.zeros((JOINT_COUNT, 3))), m.smpl_poses).rotations[:, :nj]
-        velocity = np.gradient(joints[:, :nj], 1.0 / fps, axis=0)  # central inside, one-sided at the ends
         position_root = to_root_frame(joints[:, :nj], root, rot)
         j_values = {
             "J.position": position_root,
-            "J.forward": directions_to_root_frame(np.ascontiguousarray(global_rot[..., BODY_FORWARD_COLUMN]), rot),
-            "J.up": directions_to_root_frame(np.ascontiguousarray(global_rot[..., BODY_UP_COLUMN]), rot),
-            "J.velocity": directions_to_root_frame(velocity, rot),
+            "J.forward": directions_to_root_frame(q.joint_forward, rot),
+            "J.up": directions_to_root_frame(q.joint_up, rot),
+            "J.velocity": directions_to_root_frame(q.joint_velocity, rot),
         }
 
         # T: the root over the keys, and the styles
-        seated = flags[:, LABELS.index("pelvis")].astype(bool)
-        style = styles(seated, ground_speed(root, fps), self.settings.walk_speed_m_s)
         traj_pos = to_root_frame(root[keys], root, rot)[..., :2]  # (T, 13, 2)
         traj_dir = directions_to_root_frame(forward[keys], rot)[..., :2]
-        t_values = {"T.position": traj_pos, "T.direction": traj_dir, "T.styles": style[keys]}
+        t_values = {"T.position": traj_pos, "T.direction": traj_dir, "T.styles": q.styles[keys]}
 
         # G: the goal over the keys
-        goal_pos, goal_dir, goal_act = goals(self.chair, seated, style, root, forward)
-        g_values = {"G.position": to_root_frame(goal_pos[keys], root, rot), "G.direction": directions_to_root_frame(goal_dir[keys], rot),
-                    "G.actions": goal_act[keys]}
+        g_values = {"G.position": to_root_frame(q.goal_position[keys], root, rot),
+                    "G.direction": directions_to_root_frame(q.goal_direction[keys], rot),
+                    "G.actions": q.goal_actions[keys]}
 
         # C: the hands relative to their current targets, then the local phases
-        has_target = np.all(np.isfinite(targets), axis=-1)  # (T, 2)
-        target_scene = self.chair.to_scene(np.where(has_target[..., None], targets, 0.0))  # (T, 2, 3)
+        has_target = np.all(np.isfinite(q.hand_targets), axis=-1)  # (T, 2)
         hands = joints[:, list(HAND_JOINTS)]  # (T, 2, 3)
         relative = np.empty((t, 2, KEY_COUNT, 3))
         for h in range(2):
             # (hand at the key - current target) in the current root frame: R_t^T (p_k - g_t)
-            rel = to_root_frame(hands[keys, h], target_scene[:, h], rot)
+            rel = to_root_frame(hands[keys, h], q.hand_targets_scene[:, h], rot)
             relative[:, h] = np.where(has_target[:, h, None, None], rel, 0.0)
-        phases = self._phases(contacts, seated)  # (T, 2, W)
-        key_phases = phases[keys]  # (T, 13, 2, W)
+        key_phases = q.local_phases[keys]  # (T, 13, 2, W)
         names = [h.split("_")[0] for h in HANDS]
         c_values = {f"C.hand_points.{n}": relative[:, h] for h, n in enumerate(names)}
         c_values.update({f"C.local_phases.{n}": key_phases[:, :, h] for h, n in enumerate(names)})
@@ -507,9 +558,9 @@ class FeatureExtractor:
         return CouchFeatures(
             layouts=self.layouts, **blocks,
             controlnet=lay_out(self.layouts.controlnet_input, cn_values, t),
-            labels=flags.astype(np.float32), time=m.time.copy(), valid=m.valid.copy(),
-            root_position=root, root_rotation=rot, hand_contacts=contacts, hand_targets=targets,
-            resampled=resampled)
+            labels=q.labels.astype(np.float32), time=m.time.copy(), valid=m.valid.copy(),
+            root_position=root, root_rotation=rot, hand_contacts=q.hand_contacts, hand_targets=q.hand_targets,
+            resampled=q.resampled)
 
     def _phases(self, contacts: np.ndarray, seated: np.ndarray) -> np.ndarray:
         """(T, 2) hand contacts -> (T, 2, W) local phases at 30 fps, the settings' representation."""

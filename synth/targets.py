@@ -205,13 +205,13 @@ def _level_frames(direction: np.ndarray, what: str) -> np.ndarray:
     return root_rotations(d / length[:, None])
 
 
-def _angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(..., 3) level directions -> the unsigned angle between their ground parts, in [0, pi]."""
     cross = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
     return np.arctan2(np.abs(cross), a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1])
 
 
-def _sin_cos(weights: np.ndarray, angle: np.ndarray) -> np.ndarray:
+def sin_cos_terms(weights: np.ndarray, angle: np.ndarray) -> np.ndarray:
     """(..., 3) weights and (...) angles -> (..., 3, 2): each weight times (sin, cos)."""
     return weights[..., None] * np.stack([np.sin(angle), np.cos(angle)], axis=-1)[..., None, :]
 
@@ -293,15 +293,15 @@ def couch_targets(extractor: FeatureExtractor, motion: Motion, features: CouchFe
     goal_levelled = goal_dir.copy()
     goal_levelled[:, 2] = 0.0
     distance = np.linalg.norm((goal_pos[k] - root[k])[..., :2], axis=-1)
-    turn = _angle_between(forward[k], goal_levelled[k])
+    turn = angle_between(forward[k], goal_levelled[k])
     if layouts.gating_input.block("C") != layouts.posenet_input.block("C"):
         raise UsageError("the gating input's C is not laid out as the PoseNet input's")
     gating_values = {
         "C": features.C[now],
-        "phase_terms.styles": _sin_cos(style[k], angle),
-        "phase_terms.actions": _sin_cos(goal_act[k], angle),
-        "phase_terms.actions_distance": _sin_cos(goal_act[k] * distance[..., None], angle),
-        "phase_terms.actions_angle": _sin_cos(goal_act[k] * turn[..., None], angle),
+        "phase_terms.styles": sin_cos_terms(style[k], angle),
+        "phase_terms.actions": sin_cos_terms(goal_act[k], angle),
+        "phase_terms.actions_distance": sin_cos_terms(goal_act[k] * distance[..., None], angle),
+        "phase_terms.actions_angle": sin_cos_terms(goal_act[k] * turn[..., None], angle),
     }
     gating_input = lay_out(layouts.gating_input, gating_values, t - 1)
 
