@@ -60,6 +60,11 @@ EXAMPLES = {
     "model": "python cli.py model info out/train/posenet.safetensors\n  python cli.py model info\n"
              "  python cli.py model pack --contactnet out/train/contactnet.safetensors --controlnet "
              "out/train/controlnet.safetensors --posenet out/train/posenet.safetensors --out out/couch.safetensors",
+    "synth": "python cli.py synth --chair chair.ply --out out/sit.npz\n"
+             "  python cli.py synth --chair chair.ply --contacts \"right_hand=0.1,-0.25,0.45 left_hand=0.1,0.25,0.45\" "
+             "--seconds 8 --out out/sit.npz --bvh out/sit.bvh\n"
+             "  python cli.py synth --chair scan.obj --chair-pose pose.json --start take.npz "
+             "--contacts right_hand=sample --out out/more.npz --seed 3",
     "demo": "python cli.py demo\n  python cli.py demo --out /tmp/demo.mcap",
 }
 
@@ -254,6 +259,25 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--dtype", choices=("float16", "float32"), default="float16",
                    help="storage of the weights (default float16; the statistics stay float32)")
 
+    p = job("synth", "Synthesize a person going to a chair, sitting and reaching chosen hand contacts with the COUCH "
+                     "networks, from a standing pose 2 m in front of the chair or from a recording's last frame.")
+    p.add_argument("--chair", required=True, type=Path, metavar="MESH",
+                   help="the chair: a triangle mesh in metres, z up, floor at its lowest point (.ply, .obj, ...)")
+    p.add_argument("--chair-frame", choices=("estimate", "mesh"), default="estimate",
+                   help="the chair frame: estimated from the geometry (default) or the mesh's own coordinates")
+    p.add_argument("--chair-pose", type=Path, metavar="POSE",
+                   help="the chair's pose in the scene (.json or .npz, mesh -> scene; default: the mesh's coordinates)")
+    p.add_argument("--contacts", action="append", metavar="\"right_hand=x,y,z left_hand=x,y,z\"",
+                   help="a goal's hand contacts in the scene frame (m); HAND=sample lets ContactNet propose it, a "
+                        "hand left out has none; repeat for a series (default: both hands sampled)")
+    p.add_argument("--start", type=Path, metavar="MOTION",
+                   help="start from this recording's last frame (any body file `convert` reads; default: standing)")
+    p.add_argument("--seconds", type=float, metavar="S", help="seconds to synthesize at 30 fps (default 10)")
+    p.add_argument("--out", required=True, type=Path, metavar="OUT.npz", help="the synthesized Motion")
+    p.add_argument("--bvh", type=Path, metavar="OUT.bvh", help="also write the frames on the SMPL rig as BVH")
+    p.add_argument("--ckpt", type=Path, metavar="CKPT", help="a checkpoint of the three networks (default: the shipped model)")
+    p.add_argument("--seed", type=int, default=0, help="ContactNet's draws (default 0)")
+
     p = job("demo", "Replay every shipped device stream through its real transport, record them at once into a session, "
                     "inspect it; then fuse a simulated human-chair capture (out/demo-fusion) and score it against its truth.")
     p.add_argument("--out", type=Path, default=ROOT / "out" / "demo-session.mcap", help="where the session goes (default out/demo-session.mcap)")
@@ -264,7 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
 # job name -> its module in jobs/ (imported when run, so that `--help` and light jobs load little)
 JOBS = {name: f"jobs.{name}" for name in ("devices", "decode", "record", "inspect", "calibrate", "convert",
                                           "fuse", "replay", "dataset", "train", "model",
-                                          "demo")}
+                                          "synth", "demo")}
 
 
 def run_job(args: argparse.Namespace) -> int:

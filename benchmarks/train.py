@@ -121,6 +121,23 @@ def posenet_inference(config: CouchConfig, device: torch.device, frames: int, ba
             "meets_target": fps >= INFERENCE_TARGET_FPS}
 
 
+def shipped_model_load() -> dict:
+    """Seconds to load the shipped model (jobs.model.SHIPPED_MODEL) with all three networks built,
+    median of three loads (issue 12: under 2 s)."""
+    from jobs.model import SHIPPED_MODEL
+    from synth.checkpoint import load_checkpoint
+
+    if not SHIPPED_MODEL.exists():
+        return {"path": str(SHIPPED_MODEL), "exists": False}
+    times = []
+    for _ in range(3):
+        start = time.perf_counter()
+        load_checkpoint(SHIPPED_MODEL)
+        times.append(time.perf_counter() - start)
+    return {"path": str(SHIPPED_MODEL), "exists": True, "bytes": SHIPPED_MODEL.stat().st_size,
+            "load_s_median": round(sorted(times)[1], 3), "target_s": 2.0, "meets_target": sorted(times)[1] < 2.0}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=100, help="timed training steps (PoseNet, ContactNet)")
@@ -152,6 +169,7 @@ def main() -> None:
                                "posenet_inference_batch8" + ("_1_thread" if device.type == "cpu" else ""):
                                    posenet_inference(config, device, max(args.frames // 8, 10), batch=8)}
     torch.set_num_threads(threads)
+    result["shipped_model"] = shipped_model_load()
     result["meets_target"] = result["cpu"]["posenet_inference_batch1_1_thread"]["meets_target"]
     result.update(cpus=cores, machine=platform.machine(), processor=platform.processor() or None,
                   python=platform.python_version(), torch=torch.__version__,
