@@ -277,6 +277,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bvh", type=Path, metavar="OUT.bvh", help="also write the frames on the SMPL rig as BVH")
     p.add_argument("--ckpt", type=Path, metavar="CKPT", help="a checkpoint of the three networks (default: the shipped model)")
     p.add_argument("--seed", type=int, default=0, help="ContactNet's draws (default 0)")
+    p.add_argument("--no-ik", action="store_true",
+                   help="write the networks' frames without the post-processing IK (pelvis, feet, hands)")
 
     p = job("demo", "Replay every shipped device stream through its real transport, record them at once into a session, "
                     "inspect it; then fuse a simulated human-chair capture (out/demo-fusion) and score it against its truth.")

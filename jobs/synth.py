@@ -22,6 +22,10 @@ left_hand=x,y,z" (metres); a hand named ``=sample`` is proposed by ContactNet; a
 contact in that goal. Without --contacts both hands are sampled. Each point goes through the 10 cm
 projection (synth.contact); a dropped one is named in the report and on stderr; all dropped: exit 2.
 
+The rollout is post-processed by synth.ik.post_process_ik (couch.md: the pelvis onto the seat when its
+contact exceeds 0.98, the feet locked by contact and kept 7 cm above the floor, the hands pulled onto an
+active contact within 0.5 m while seated); ``--no-ik`` writes the networks' frames as they are.
+
 Output: OUT.npz, a Motion (body.motion) of the synthesized frames at 30 fps in the scene, provenance
 "synthesized", its foot contacts from the predicted ankle contacts, with the extra arrays
 ``contact_labels`` (N, 5) (names in ``contact_label_names``, synth.labels.LABELS order: the
@@ -45,6 +49,7 @@ from fusion.align import RigidTransform
 from ingest.chairs import load_chair_poses, load_chair_triangles
 from synth.chair import ChairMesh, estimate_chair_frame
 from synth.checkpoint import load_checkpoint
+from synth.ik import post_process_ik
 from synth.labels import LABELS
 from synth.synthesis import FREE, ContactGoal, SynthesisRequest, synthesize
 
@@ -166,7 +171,7 @@ def run(args) -> int:
         start = read_motion(Path(args.start))
     networks, ckpt = load_networks(args.ckpt)
     request = SynthesisRequest(chair, goals, start=start, seconds=args.seconds or 10.0, seed=args.seed)
-    result = synthesize(networks, request)
+    result = synthesize(networks, request, post_process=None if args.no_ik else post_process_ik)
     for message in result.report.messages:
         print(message, file=sys.stderr)
     save_result(result, out)
