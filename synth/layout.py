@@ -132,6 +132,10 @@ class Layout:
     name: str
     blocks: tuple[Block, ...]
     _offsets: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+    # path -> _walk's result and path -> indices (read-only): the run time looks the same paths up
+    # every frame, and a layout never changes
+    _walks: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+    _indices: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         blocks = tuple(self.blocks)
@@ -164,6 +168,12 @@ class Layout:
 
     def _walk(self, path: str) -> tuple[int, Block, str | None]:
         """(offset of the first occurrence, block, the repeated ancestor's path or None)."""
+        found = self._walks.get(path) if isinstance(path, str) else None
+        if found is None:
+            found = self._walks[path] = self._walk_uncached(path)
+        return found
+
+    def _walk_uncached(self, path: str) -> tuple[int, Block, str | None]:
         if not isinstance(path, str) or not path:
             raise UsageError(f"a block path must be a non-empty string, not {path!r}")
         layout, offset, repeated, names = self, 0, None, path.split(".")
@@ -205,7 +215,15 @@ class Layout:
 
     def indices(self, path: str) -> np.ndarray:
         """(n,) every index of the vector that the block at ``path`` covers, ascending; for a part of
-        a repeated block, its values in every occurrence (``indices("J.velocity")``: 22 x 3)."""
+        a repeated block, its values in every occurrence (``indices("J.velocity")``: 22 x 3). The
+        array is shared between calls and read-only."""
+        found = self._indices.get(path) if isinstance(path, str) else None
+        if found is None:
+            found = self._indices[path] = self._indices_uncached(path)
+            found.setflags(write=False)
+        return found
+
+    def _indices_uncached(self, path: str) -> np.ndarray:
         self._walk(path)  # one error message for a bad path
         starts, layout, names = np.zeros(1, dtype=np.int64), self, path.split(".")
         for i, name in enumerate(names):
@@ -231,7 +249,8 @@ class Layout:
         offset, block, repeated = self._walk(path)
         if repeated is None:
             return x[..., offset:offset + block.size]
-        return x[..., self.indices(path)]
+        index = self.indices(path)
+        return x[..., index if isinstance(x, np.ndarray) else index.copy()]  # torch wants writable indices
 
     def view(self, x, path: str):
         """(..., total) -> (..., rows, width): the block at ``path`` with one row per occurrence, its
