@@ -65,6 +65,9 @@ EXAMPLES = {
              "--seconds 8 --out out/sit.npz --bvh out/sit.bvh\n"
              "  python cli.py synth --chair scan.obj --chair-pose pose.json --start take.npz "
              "--contacts right_hand=sample --out out/more.npz --seed 3",
+    "eval": "python cli.py eval --data out/couch-layout --out out/eval/table3.json\n"
+            "  python cli.py eval --data out/couch-layout --ckpt out/couch.safetensors --out out/eval/table3.json "
+            "--png out/eval/rollouts.png --sequences 10 --seconds 20 --seed 1",
     "demo": "python cli.py demo\n  python cli.py demo --out /tmp/demo.mcap",
 }
 
@@ -280,6 +283,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-ik", action="store_true",
                    help="write the networks' frames without the post-processing IK (pelvis, feet, hands)")
 
+    p = job("eval", "The COUCH evaluation (the supplementary's table 3) on a dataset folder's test split: COUCH "
+                    "against PoseNet and PoseNet+, foot skating, penetration and distance to contact, beside the "
+                    "paper's numbers; JSON results and a PNG of example rollouts.")
+    p.add_argument("--data", required=True, type=Path, metavar="DIR",
+                   help="a dataset folder (per sequence motion.npz, chair.ply, meta.json; split.json): its test split")
+    p.add_argument("--ckpt", type=Path, metavar="CKPT", help="a checkpoint of the networks (default: the shipped model)")
+    p.add_argument("--out", required=True, type=Path, metavar="RESULTS.json", help="the results")
+    p.add_argument("--png", type=Path, metavar="FILE.png", help="the example rollouts (default: RESULTS.png beside --out)")
+    p.add_argument("--sequences", type=int, metavar="N", help="evaluate at most the first N usable test sequences")
+    p.add_argument("--seconds", type=float, metavar="S", help="seconds per attempt at 30 fps (default 20)")
+    p.add_argument("--seed", type=int, default=0, help="the requests' seed (default 0)")
+
     p = job("demo", "Replay every shipped device stream through its real transport, record them at once into a session, "
                     "inspect it; then fuse a simulated human-chair capture (out/demo-fusion) and score it against its truth.")
     p.add_argument("--out", type=Path, default=ROOT / "out" / "demo-session.mcap", help="where the session goes (default out/demo-session.mcap)")
@@ -290,7 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
 # job name -> its module in jobs/ (imported when run, so that `--help` and light jobs load little)
 JOBS = {name: f"jobs.{name}" for name in ("devices", "decode", "record", "inspect", "calibrate", "convert",
                                           "fuse", "replay", "dataset", "train", "model",
-                                          "synth", "demo")}
+                                          "synth", "eval", "demo")}
 
 
 def run_job(args: argparse.Namespace) -> int:

@@ -62,10 +62,36 @@ is refused. The first synthesized frame is one frame (1/30 s) after the start fr
 start's + 1/30 s (the standing take's last frame counts as -1/30 s, so a standing start's first
 frame is at 0 s).
 
-Not here: post-processing IK (foot locking and the 7 cm floor clearance, hand IK toward an active
-contact within 0.5 m, pelvis IK when the pelvis contact exceeds 0.98: couch.md), not built yet;
-``synthesize``'s ``post_process`` is where it goes (a function from the raw rollout to the raw
-rollout). Nor the CLI jobs (synth, extend, fill).
+Control modes (``synthesize(..., control=...)``, CONTROL_MODES), the supplementary's table-3 methods.
+The series, the activation of the targets and the report are the same in every mode; what differs
+is the hand control that reaches PoseNet's C block (and, through C, its gating input):
+- "controlnet" (COUCH): the loop above.
+- "none" (the PoseNet baseline, "a vanilla PoseNet without conditioning on the contacts"): ControlNet
+  is not run and C carries no control, as C is in a training take whose hands never have a target
+  nor a contact (synth.features: hand points zero without a target; local phases zero, which both
+  phase methods give a hand that never touches: the starke fit has amplitude 0, the ramp has no key
+  frame after the first sitting one). So the state's control holds no target, zero hand
+  trajectories and zero local phases, past and future, from the start frame on. The targets still
+  activate and are reached as above (the result's hand_targets, goal and report say so), only
+  PoseNet never sees them. Same trained PoseNet: the paper's baseline may have been trained
+  without C; the project has one PoseNet and feeds it the C of a take without contacts.
+- "straight" (PoseNet+, "a straight line from hand to the contact instead of our control signal"):
+  ControlNet is not run; the hand trajectories of frame s (C's keys 6-12, and the ControlNet input,
+  unused) are the straight line from the hand's current point h (frame s's hand joint) to its
+  target p, reached at the last key: key k (frame offset o_k = 0, 5, ..., 30) holds R_s^T (h - p)
+  (1 - o_k / 30), R_s frame s's root rotation (``straight_hand_trajectories``); key 6 is the hand's
+  own offset, key 12 zero. The line is drawn anew every frame from where the hand is, so it always
+  asks for the contact one second ahead (a receding horizon with no velocity profile, which is the
+  baseline's point). A hand without an active target has zero trajectories (as C). The local
+  phases are zero, past and future (ControlNet predicts them; without it nothing at run time knows
+  when a contact begins). C's past keys (0-5) are the real past hand points relative to the
+  target, as in COUCH.
+
+Not here: the post-processing IK (couch.md: foot locking and the 7 cm floor clearance, hand IK
+toward an active contact within 0.5 m, pelvis IK when the pelvis contact exceeds 0.98) is
+synth.ik.post_process_ik, passed as ``synthesize``'s ``post_process`` (a function from the raw
+rollout to the raw rollout; synth.ik imports this module, so it is not imported here); the CLI jobs
+are jobs/synth.py and jobs/eval.py.
 """
 from __future__ import annotations
 
@@ -88,6 +114,7 @@ from synth.chair import ChairMesh
 from synth.contact import PROJECTION_RADIUS_M, project_contacts
 from synth.features import (
     FPS_TOLERANCE,
+    HAND_JOINTS,
     STYLE_INDEX,
     FeatureExtractor,
     FeatureSettings,
@@ -101,6 +128,7 @@ from synth.layout import (
     FUTURE_KEYS,
     HANDS,
     KEY_COUNT,
+    KEY_FRAME_OFFSETS,
     KEY_SAMPLES,
     SERIES_FPS,
     SERIES_SAMPLES,
@@ -110,7 +138,19 @@ from synth.layout import (
     couch_layouts,
 )
 from synth.networks import ContactNet, ControlNet, CouchNetworks, PoseNet
-from synth.rollout import PAST_FRAMES, RolloutState, frame_inputs, next_inputs, recorded_take, start_state
+from synth.rollout import (
+    PAST_FRAMES,
+    ControlState,
+    RolloutState,
+    RolloutStep,
+    decode_controlnet,
+    decode_posenet,
+    frame_inputs,
+    next_inputs,
+    pose_from_joints,
+    recorded_take,
+    start_state,
+)
 from synth.targets import HAND_NAMES, contactnet_pairs
 
 # ---- settings ------------------------------------------------------------------------------------------
@@ -132,6 +172,7 @@ PROVENANCE_NAMES = ("synthesized",)
 SOURCE = "COUCH synthesis"
 FREE = "free"  # a ContactGoal hand with no contact (None: ContactNet proposes one)
 FLAT_M = 1e-6  # a shorter levelled direction has no facing on the ground
+CONTROL_MODES = ("controlnet", "none", "straight")  # COUCH, the PoseNet baseline, PoseNet+ (module docstring)
 
 assert tuple(NETWORK_CONTROL) == tuple(STYLES), "the network control weights follow the styles' order"
 assert tuple(HAND_NAMES) == ("right", "left") and len(HANDS) == 2, "hands are right, then left"
@@ -503,6 +544,66 @@ def runtime_blend(layouts: CouchLayouts, state: RolloutState, posenet_output, co
     return y
 
 
+# ---- the baselines' hand control (pure) ------------------------------------------------------------------
+def straight_hand_trajectories(hand_points: np.ndarray, targets: np.ndarray, root_rotation: np.ndarray) -> np.ndarray:
+    """(2, 7, 3): per hand the straight line from its point to its target at keys 6-12, as (hand point -
+    target) in the root axes (what ControlState.hand_trajectories holds): key k at frame offset o_k
+    (0, 5, ..., 30) is R^T (h - p) (1 - o_k / 30), so key 6 is where the hand is and key 12 on the
+    target. hand_points, targets (2, 3) scene (a target row NaN: that hand has none, and zeros);
+    root_rotation (3, 3) root -> scene."""
+    h = np.asarray(hand_points, dtype=np.float64)
+    p = np.asarray(targets, dtype=np.float64)
+    rot = np.asarray(root_rotation, dtype=np.float64)
+    if h.shape != (len(HANDS), 3) or p.shape != (len(HANDS), 3) or rot.shape != (3, 3):
+        raise UsageError(f"hand points and targets must be (2, 3) and the root rotation (3, 3), not {h.shape}, "
+                         f"{p.shape} and {rot.shape}")
+    has = np.all(np.isfinite(p), axis=-1)
+    offset = directions_to_root_frame((h - np.where(has[:, None], p, h))[None], rot[None])[0]  # (2, 3)
+    remaining = 1.0 - np.array([KEY_FRAME_OFFSETS[k] for k in FUTURE_KEYS], dtype=np.float64) / KEY_FRAME_OFFSETS[-1]
+    return np.where(has[:, None, None], offset[:, None, :] * remaining[None, :, None], 0.0)
+
+
+def baseline_control(control: ControlState, root_rotation: np.ndarray, mode: str) -> ControlState:
+    """A frame's control state as the baseline ``mode`` feeds PoseNet (module docstring, "Control
+    modes"): "none" without targets, hand trajectories or local phases; "straight" with the straight
+    line to the targets (``straight_hand_trajectories``) and no local phases; "controlnet" as it is."""
+    if mode == "controlnet":
+        return control
+    if mode not in CONTROL_MODES:
+        raise UsageError(f"control must be one of {', '.join(CONTROL_MODES)}, not {mode!r}")
+    targets = control.hand_targets if mode == "straight" else np.full_like(control.hand_targets, np.nan)
+    trajectories = (straight_hand_trajectories(control.hand_points, targets, root_rotation) if mode == "straight"
+                    else np.zeros_like(control.hand_trajectories))
+    return replace(control, hand_targets=targets, hand_trajectories=trajectories,
+                   local_phases=np.zeros_like(control.local_phases),
+                   past_local_phases=np.zeros_like(control.past_local_phases))
+
+
+def scene_targets(chair: ChairMesh, chair_points: np.ndarray) -> np.ndarray:
+    """(2, 3) chair-frame hand targets (NaN rows: none) -> the scene, NaN rows kept (as
+    synth.rollout.next_inputs places them)."""
+    p = np.asarray(chair_points, dtype=np.float64)
+    has = np.all(np.isfinite(p), axis=-1)[:, None]
+    return np.where(has, chair.to_scene(np.where(has, p, 0.0)), np.nan)
+
+
+def baseline_step(extractor: FeatureExtractor, skeleton: Skeleton, state: RolloutState, posenet_output,
+                  chair_targets: np.ndarray, mode: str) -> RolloutStep:
+    """synth.rollout.next_inputs for a baseline ``mode`` ("none" or "straight"): PoseNet's decoded
+    prediction, its body, and a control state that no ControlNet output made (``baseline_control``
+    on the decoding of an all-zero ControlNet output, whose trajectories and phases are zero) ->
+    frame s's state, body and inputs."""
+    layouts = extractor.layouts
+    decoded = decode_posenet(layouts, state, posenet_output)
+    pose = decoded.state
+    body = pose_from_joints(skeleton, pose.joint_positions, pose.joint_forward, pose.joint_up)
+    nothing = np.zeros(layouts.controlnet_output.total)
+    control = decode_controlnet(layouts, state, nothing, hand_points=body.joints[list(HAND_JOINTS)],
+                                hand_targets=scene_targets(extractor.chair, chair_targets))
+    new = RolloutState(pose, baseline_control(control, pose.root_rotation, mode))
+    return RolloutStep(new, body, decoded, frame_inputs(extractor, new))
+
+
 # ---- the series of goals (pure) --------------------------------------------------------------------------
 def goal_reached(hand_points: np.ndarray, targets: np.ndarray, *, reach_m: float = REACH_M) -> bool:
     """Whether every hand with a target (a finite row of ``targets`` (2, 3)) has its point (2, 3), same
@@ -754,14 +855,19 @@ class _Series:
 
 
 def synthesize(networks, request: SynthesisRequest, *, settings: FeatureSettings | None = None,
-               post_process: Callable[[RawRollout], RawRollout] | None = None) -> SynthesisResult:
+               post_process: Callable[[RawRollout], RawRollout] | None = None,
+               control: str = "controlnet") -> SynthesisResult:
     """The motion ``request`` asks for, rolled out by ``networks`` (CouchNetworks or a checkpoint's
     {name: network}; ContactNet only where a contact is sampled) as the module docstring says.
     settings: the features' (synth.features.FeatureSettings; its phases must be the networks').
-    post_process: a step applied to the raw rollout before it becomes the Motion (the seam for
-    couch.md's post-processing IK, which is not built yet: None applies nothing)."""
+    post_process: a step applied to the raw rollout before it becomes the Motion
+    (synth.ik.post_process_ik: couch.md's post-processing IK; None applies nothing). control: the hand
+    control PoseNet gets, one of CONTROL_MODES (module docstring, "Control modes"): "controlnet"
+    (COUCH), "none" (the PoseNet baseline) or "straight" (PoseNet+)."""
     if not isinstance(request, SynthesisRequest):
         raise UsageError(f"the request must be a SynthesisRequest, not {type(request).__name__}")
+    if not isinstance(control, str) or control not in CONTROL_MODES:
+        raise UsageError(f"control must be one of {', '.join(CONTROL_MODES)}, not {control!r}")
     contactnet, controlnet, posenet = _network_parts(networks)
     layouts = posenet.layouts
     settings = FeatureSettings(phases=layouts.phases) if settings is None else settings
@@ -793,6 +899,8 @@ def synthesize(networks, request: SynthesisRequest, *, settings: FeatureSettings
         skeleton = request.skeleton or skeleton_from_motion(frames_of(request.start, slice(recent, None)))
         start_motion, start_kind, start_time = request.start, "recorded", float(request.start.time[-1])
     state, series.active = start_rollout(extractor, start_motion, series.targets[series.goal])
+    if control != "controlnet":
+        state = RolloutState(state.pose, baseline_control(state.control, state.pose.root_rotation, control))
     inputs = frame_inputs(extractor, state)
     command = sitting_goal(chair)[2][CURRENT_KEY]
 
@@ -804,9 +912,10 @@ def synthesize(networks, request: SynthesisRequest, *, settings: FeatureSettings
     lstm = None
     with _inference([controlnet, posenet]):
         for f in range(n):
-            c_out = controlnet.step(controlnet.normalise_input(torch.from_numpy(inputs.controlnet)[None]), lstm)
-            lstm = c_out.state
-            control = controlnet.denormalise_output(c_out.prediction)[0].double().numpy()
+            if control == "controlnet":
+                c_out = controlnet.step(controlnet.normalise_input(torch.from_numpy(inputs.controlnet)[None]), lstm)
+                lstm = c_out.state
+                control_output = controlnet.denormalise_output(c_out.prediction)[0].double().numpy()
             p_out = posenet(posenet.normalise_input(torch.from_numpy(inputs.posenet)[None]),
                             posenet.normalise_gating(torch.from_numpy(inputs.gating)[None]))
             predicted = posenet.denormalise_output(p_out.prediction)[0].double().numpy()
@@ -815,14 +924,19 @@ def synthesize(networks, request: SynthesisRequest, *, settings: FeatureSettings
                 series.active = True
             if series.active:
                 series.active_frame.setdefault(series.goal, f)
-            step = next_inputs(extractor, skeleton, state, blended, control, hand_targets=series.chair_targets())
+            if control == "controlnet":
+                step = next_inputs(extractor, skeleton, state, blended, control_output,
+                                   hand_targets=series.chair_targets())
+            else:
+                step = baseline_step(extractor, skeleton, state, blended, series.chair_targets(), control)
             state, inputs = step.state, step.inputs
             poses[f], trans[f], joints[f] = step.body.poses, step.body.trans, step.body.joints
             contacts[f] = state.pose.contacts
-            hand_targets[f] = state.control.hand_targets
+            # the active targets in the scene (the "none" control state holds none: PoseNet is not told)
+            hand_targets[f] = scene_targets(chair, series.chair_targets())
             if series.active:
                 goal_index[f] = series.goal
-                if goal_reached(state.control.hand_points, state.control.hand_targets):
+                if goal_reached(state.control.hand_points, hand_targets[f]):
                     series.reached_frame.setdefault(series.goal, f)
                     nxt = next_goal(series.position, len(series.order), True)
                     if nxt != series.position:
