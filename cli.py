@@ -68,6 +68,8 @@ EXAMPLES = {
     "eval": "python cli.py eval --data out/couch-layout --out out/eval/table3.json\n"
             "  python cli.py eval --data out/couch-layout --ckpt out/couch.safetensors --out out/eval/table3.json "
             "--png out/eval/rollouts.png --sequences 10 --seconds 20 --seed 1",
+    "extend": "python cli.py extend take.npz --chair chair.ply --contacts \"right_hand=0.1,-0.25,0.45\" --seconds 6 "
+              "--out out/take-extended.npz",
     "demo": "python cli.py demo\n  python cli.py demo --out /tmp/demo.mcap",
 }
 
@@ -262,26 +264,35 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--dtype", choices=("float16", "float32"), default="float16",
                    help="storage of the weights (default float16; the statistics stay float32)")
 
+    def chair_options(p) -> None:
+        p.add_argument("--chair", required=True, type=Path, metavar="MESH",
+                       help="the chair: a triangle mesh in metres, z up, floor at its lowest point (.ply, .obj, ...)")
+        p.add_argument("--chair-frame", choices=("estimate", "mesh"), default="estimate",
+                       help="the chair frame: estimated from the geometry (default) or the mesh's own coordinates")
+        p.add_argument("--chair-pose", type=Path, metavar="POSE",
+                       help="the chair's pose in the scene (.json or .npz, mesh -> scene; default: the mesh's coordinates)")
+        p.add_argument("--contacts", action="append", metavar="\"right_hand=x,y,z left_hand=x,y,z\"",
+                       help="a goal's hand contacts in the scene frame (m); HAND=sample lets ContactNet propose it, a "
+                            "hand left out has none; repeat for a series (default: both hands sampled)")
+        p.add_argument("--seconds", type=float, metavar="S", help="seconds to synthesize at 30 fps (default 10)")
+        p.add_argument("--out", required=True, type=Path, metavar="OUT.npz", help="the Motion written")
+        p.add_argument("--bvh", type=Path, metavar="OUT.bvh", help="also write the frames on the SMPL rig as BVH")
+        p.add_argument("--ckpt", type=Path, metavar="CKPT",
+                       help="a checkpoint of the three networks (default: the shipped model)")
+        p.add_argument("--seed", type=int, default=0, help="ContactNet's draws (default 0)")
+        p.add_argument("--no-ik", action="store_true",
+                       help="write the networks' frames without the post-processing IK (pelvis, feet, hands)")
+
     p = job("synth", "Synthesize a person going to a chair, sitting and reaching chosen hand contacts with the COUCH "
                      "networks, from a standing pose 2 m in front of the chair or from a recording's last frame.")
-    p.add_argument("--chair", required=True, type=Path, metavar="MESH",
-                   help="the chair: a triangle mesh in metres, z up, floor at its lowest point (.ply, .obj, ...)")
-    p.add_argument("--chair-frame", choices=("estimate", "mesh"), default="estimate",
-                   help="the chair frame: estimated from the geometry (default) or the mesh's own coordinates")
-    p.add_argument("--chair-pose", type=Path, metavar="POSE",
-                   help="the chair's pose in the scene (.json or .npz, mesh -> scene; default: the mesh's coordinates)")
-    p.add_argument("--contacts", action="append", metavar="\"right_hand=x,y,z left_hand=x,y,z\"",
-                   help="a goal's hand contacts in the scene frame (m); HAND=sample lets ContactNet propose it, a "
-                        "hand left out has none; repeat for a series (default: both hands sampled)")
+    chair_options(p)
     p.add_argument("--start", type=Path, metavar="MOTION",
                    help="start from this recording's last frame (any body file `convert` reads; default: standing)")
-    p.add_argument("--seconds", type=float, metavar="S", help="seconds to synthesize at 30 fps (default 10)")
-    p.add_argument("--out", required=True, type=Path, metavar="OUT.npz", help="the synthesized Motion")
-    p.add_argument("--bvh", type=Path, metavar="OUT.bvh", help="also write the frames on the SMPL rig as BVH")
-    p.add_argument("--ckpt", type=Path, metavar="CKPT", help="a checkpoint of the three networks (default: the shipped model)")
-    p.add_argument("--seed", type=int, default=0, help="ContactNet's draws (default 0)")
-    p.add_argument("--no-ik", action="store_true",
-                   help="write the networks' frames without the post-processing IK (pelvis, feet, hands)")
+
+    p = job("extend", "Continue a recording from its last frame toward new chair contacts with the COUCH networks; the "
+                      "recorded frames are written back bit for bit, the new ones after them at the recording's rate.")
+    p.add_argument("motion", type=Path, metavar="MOTION", help="the recording (any body file `convert` reads)")
+    chair_options(p)
 
     p = job("eval", "The COUCH evaluation (the supplementary's table 3) on a dataset folder's test split: COUCH "
                     "against PoseNet and PoseNet+, foot skating, penetration and distance to contact, beside the "
@@ -305,7 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
 # job name -> its module in jobs/ (imported when run, so that `--help` and light jobs load little)
 JOBS = {name: f"jobs.{name}" for name in ("devices", "decode", "record", "inspect", "calibrate", "convert",
                                           "fuse", "replay", "dataset", "train", "model",
-                                          "synth", "eval", "demo")}
+                                          "synth", "extend", "eval", "demo")}
 
 
 def run_job(args: argparse.Namespace) -> int:

@@ -104,3 +104,61 @@ def test_contact_specs_give_points_sampled_hands_and_free_hands():
     np.testing.assert_allclose(goal.right, [0.1, 0.0, 0.4], atol=1e-9)
     assert goal.left == FREE
     assert contact_goals(None, chair) == (ContactGoal(None, None),)
+
+
+# ---- extend --------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def recording(files):
+    """A 60 fps recording of the standing start (the hold networks' pose), 1.5 s, SMPL layout."""
+    from dataclasses import replace as _replace
+
+    mesh, _, _ = files
+    placed = box_chair()
+    take = standing_take(ChairMesh(placed.vertices, placed.triangles), SKELETON).resample(60.0)
+    return _replace(take, time=take.time + 3.0)  # its own clock, not starting at 0
+
+
+def test_extend_keeps_every_recorded_frame_bit_for_bit_and_continues_at_its_rate(files, recording, tmp_path, capsys):
+    from body.motion import save_motion
+
+    mesh, ckpt, _ = files
+    source, out = tmp_path / "take.npz", tmp_path / "extended.npz"
+    save_motion(recording, source)
+    code = cli.main(["extend", str(source), "--chair", str(mesh), "--chair-frame", "mesh", "--ckpt", str(ckpt),
+                     "--contacts", f"right_hand=0,0,{SEAT_TOP}", "--seconds", "0.5", "--out", str(out), "--no-ik"])
+    report = json.loads(capsys.readouterr().out)
+    assert code == 0
+    extended = load_motion(out)
+    n = recording.frame_count
+    for name, value in recording.to_arrays().items():
+        if np.ndim(value) and name not in ("provenance_names",):
+            np.testing.assert_array_equal(getattr(extended, name)[:n] if name not in ("betas",) else extended.betas,
+                                          value, err_msg=name)
+    new = extended.frame_count - n
+    assert new == report["synthesized_frames"] == 30  # 0.5 s at the recording's 60 fps
+    np.testing.assert_allclose(np.diff(extended.time), 1 / 60, atol=1e-9)
+    assert extended.mocap_framerate == 60.0
+    names = extended.provenance_names
+    assert [names[c] for c in extended.provenance[n:]] == ["synthesized"] * new
+    assert [names[c] for c in extended.provenance[:n]] == [recording.provenance_names[c] for c in recording.provenance]
+    # the hold networks keep the pose: the first new frame continues the last recorded one
+    assert np.abs(extended.joints[n] - extended.joints[n - 1]).max() < 0.01
+    with np.load(out) as npz:
+        np.testing.assert_array_equal(npz["synthesized_frames"], np.arange(n, n + new))
+        assert npz["contact_labels"].shape == (new, len(LABELS))
+
+
+def test_extend_at_30_fps_appends_the_synthesized_frames_as_they_are(recording):
+    from jobs.extend import extend_motion
+    from synth.synthesis import SynthesisRequest, synthesize
+
+    take = recording.resample(30.0)
+    placed = box_chair()
+    chair = ChairMesh(placed.vertices, placed.triangles)
+    nets = hold_networks(hold_output(chair, standing_take(chair, SKELETON)), noise=1e-6)
+    result = synthesize(nets, SynthesisRequest(chair, (ContactGoal((0.0, 0.0, SEAT_TOP), FREE),), start=take,
+                                               seconds=0.3, skeleton=SKELETON))
+    extended, new = extend_motion(take, result.motion)
+    np.testing.assert_array_equal(extended.poses[new], result.motion.poses)
+    np.testing.assert_array_equal(extended.time[new], result.motion.time)
+    np.testing.assert_array_equal(extended.poses[: take.frame_count], take.poses)
