@@ -108,11 +108,10 @@ def test_contact_specs_give_points_sampled_hands_and_free_hands():
 
 # ---- extend --------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def recording(files):
-    """A 60 fps recording of the standing start (the hold networks' pose), 1.5 s, SMPL layout."""
+def recording():
+    """A 60 fps recording of the standing start (the hold networks' pose), SMPL layout."""
     from dataclasses import replace as _replace
 
-    mesh, _, _ = files
     placed = box_chair()
     take = standing_take(ChairMesh(placed.vertices, placed.triangles), SKELETON).resample(60.0)
     return _replace(take, time=take.time + 3.0)  # its own clock, not starting at 0
