@@ -32,12 +32,12 @@ values already emitted, and emits each frame ``lag`` frames after it arrived.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
-from body.contacts import CONTACT_JOINTS
+from body.contacts import CONTACT_JOINTS, ContactSettings
 from body.skeleton import JOINT_COUNT, fk_component_major
 from body.so3 import cross as _cross
 from body.so3 import inv3_sym as _inv3_sym
@@ -74,6 +74,10 @@ _DESCENDANT_MATRIX = np.ascontiguousarray(_ANCESTOR_MATRIX.T)
 CG_DTYPE = np.float32
 MAX_WORKERS = 8
 BANDED_MIN_FRAMES = 64  # below this (the online smoother's windows) the per-frame blocks are cheaper
+# A contact run whose foot point moves faster than this on most of its frames is a wrong flag, not a plant:
+# the contact detector's own speed for leaving contact (a planted foot sliding while turning or sitting
+# down stays below it, body.contacts.ContactSettings)
+MAX_CONTACT_SPEED_M_S = ContactSettings().off_speed_m_s
 _TREE = {np.dtype(np.float64): (_ANCESTOR_MATRIX, _DESCENDANT_MATRIX),
          np.dtype(CG_DTYPE): (_ANCESTOR_MATRIX.astype(CG_DTYPE), _DESCENDANT_MATRIX.astype(CG_DTYPE))}
 
@@ -668,19 +672,25 @@ class ContactTargetStats:
     runs_rejected_spread: int  # a planted foot that "moves" this much is a wrong flag, not a slide to remove
     runs_rejected_length: int  # a flag that never changes says nothing
     frames_targeted: int
+    runs_rejected_speed: int = 0  # the foot travelled faster than a planted one can: a wrong flag
 
     def to_json(self) -> dict:
         return dict(self.__dict__)
 
 
 def contact_targets(feet: np.ndarray, contacts: np.ndarray, time: np.ndarray, *, max_spread_m: float = 0.15,
+                    max_speed_m_s: float = MAX_CONTACT_SPEED_M_S,
                     max_run_fraction: float | None = None) -> tuple[np.ndarray, np.ndarray, ContactTargetStats]:
     """Eq. 2's targets: each contact run's mean foot-joint position. feet (T, 4, 3) m, contacts (T, 4) bool.
 
     Returns targets (T, 4, 3) (NaN off contact), mask (T, 4), stats. A run whose points spread more than
-    max_spread_m from their mean (a flag that stayed on while the foot moved) is not used: it is counted
-    instead. A run over the whole take is a person standing still and is used; max_run_fraction, when
-    given, refuses runs longer than that fraction of the sequence (counted as runs_rejected_length)."""
+    max_spread_m from their mean, or that move faster than max_speed_m_s (run_speeds) on most of its frames,
+    is a flag that stayed on while the foot moved: it is not used, it is counted instead. The speed catches the
+    short wrong flags that the spread lets through: a foot lifting into a step travels 5-10 cm in a
+    tenth of a second, no more than a planted heel rolls over a whole stance, and pinning it to its mean
+    drags the whole body after it (centimetres on every joint while the flag lasts). A run over the whole
+    take is a person standing still and is used; max_run_fraction, when given, refuses runs longer than
+    that fraction of the sequence (counted as runs_rejected_length)."""
     from fusion.metrics import contact_runs
 
     feet = np.asarray(feet, np.float64)
@@ -688,7 +698,8 @@ def contact_targets(feet: np.ndarray, contacts: np.ndarray, time: np.ndarray, *,
     t = feet.shape[0]
     targets = np.full(feet.shape, np.nan)
     mask = np.zeros(contacts.shape, bool)
-    runs = used = spread = length = 0
+    time = np.asarray(time, np.float64)
+    runs = used = spread = length = fast = 0
     for k in range(contacts.shape[1]):
         for a, b in contact_runs(contacts[:, k]):
             runs += 1
@@ -700,10 +711,34 @@ def contact_targets(feet: np.ndarray, contacts: np.ndarray, time: np.ndarray, *,
             if np.max(np.linalg.norm(pts - mean, axis=1)) > max_spread_m:
                 spread += 1
                 continue
+            if np.mean(run_speeds(pts, time[a:b]) > max_speed_m_s) > 0.5:
+                fast += 1
+                continue
             used += 1
             targets[a:b, k] = mean
             mask[a:b, k] = True
-    return targets, mask, ContactTargetStats(runs, used, spread, length, int(mask.sum()))
+    return targets, mask, ContactTargetStats(runs, used, spread, length, int(mask.sum()), fast)
+
+
+def speed_window_frames(dt: float) -> int:
+    """Frames (>= 2) across which a foot point's speed is measured: the contact detector's speed window
+    (body.contacts.ContactSettings.speed_window_s). Over neighbouring frames, millimetres of estimate noise
+    would already read as tenths of a metre per second."""
+    return 2 * max(1, round(ContactSettings().speed_window_s / (2.0 * dt)))
+
+
+def run_speeds(points: np.ndarray, time: np.ndarray) -> np.ndarray:
+    """(F,) m/s: the speed of a contact run's point (F, 3) at each of its frames, its displacement across
+    speed_window_frames centred there and clipped to the run (the swing before and after is not the run's).
+    In 3-D, unlike the detector's horizontal speed: a foot lifting straight up is not planted either.
+    Zeros for a run of one frame (which constrains nothing: its target is where it is)."""
+    f = points.shape[0]
+    if f < 2:
+        return np.zeros(f)
+    half = speed_window_frames(float(np.median(np.diff(time)))) // 2
+    idx = np.arange(f)
+    lo, hi = np.maximum(idx - half, 0), np.minimum(idx + half, f - 1)
+    return np.linalg.norm(points[hi] - points[lo], axis=-1) / (time[hi] - time[lo])
 
 
 # ---- online --------------------------------------------------------------------------------------------
@@ -713,11 +748,13 @@ class FixedLagSmoother:
     The window holds ``history`` frames already emitted (held, they anchor the smoothness terms) and the
     lag + 1 newest frames (free), warm-started from the previous window's solution; a new frame starts
     from its observation carrying the previous frame's correction. Eq. 2 targets are causal: a contact
-    run's target is the running mean of its foot positions from the onset up to the newest frame."""
+    run's target is the running mean of its foot positions from the onset up to the newest frame, and a run
+    is dropped while it fails contact_targets' tests on the frames seen so far (the spread: for good; the
+    speed, measured backwards over speed_window_frames: while most of its frames so far are fast)."""
 
     def __init__(self, offsets: np.ndarray, dt: float, *, weights: SmoothingWeights = SmoothingWeights(),
                  lag_frames: int = 6, history_frames: int | None = None, cg_iterations: int = 3,
-                 max_spread_m: float = 0.15):
+                 max_spread_m: float = 0.15, max_speed_m_s: float = MAX_CONTACT_SPEED_M_S):
         if lag_frames < 1:
             raise UsageError(f"the lag must be at least one frame, not {lag_frames}")
         self.offsets = np.asarray(offsets, np.float64)
@@ -727,6 +764,7 @@ class FixedLagSmoother:
         self.history = int(history_frames if history_frames is not None else max(3, self.lag))
         self.settings = SolverSettings(gn_iterations=1, cg_iterations=cg_iterations)
         self.max_spread_m = max_spread_m
+        self.max_speed_m_s = max_speed_m_s
         self.stats = SolveStats(windows=0)
         self.targets_used: np.ndarray | None = None
 
@@ -748,7 +786,10 @@ class FixedLagSmoother:
         run_start = np.full(len(FOOT_CONTACTS), -1)
         run_sum = np.zeros((len(FOOT_CONTACTS), 3))
         rejected = np.zeros(len(FOOT_CONTACTS), bool)
+        fast = np.zeros(len(FOOT_CONTACTS), int)  # frames of the current run so far that moved too fast
+        timed = np.zeros(len(FOOT_CONTACTS), int)  # frames of the current run so far with a speed
         used = np.zeros((t, len(FOOT_CONTACTS)), bool)
+        speed_span = speed_window_frames(self.dt)
         contacts = np.asarray(contacts, bool)
         feet = np.asarray(feet, np.float64)
         per_frame: list[float] = []
@@ -760,13 +801,17 @@ class FixedLagSmoother:
                     run_start[k] = -1
                     continue
                 if run_start[k] < 0:
-                    run_start[k], run_sum[k], rejected[k] = n, 0.0, False
+                    run_start[k], run_sum[k], rejected[k], fast[k], timed[k] = n, 0.0, False, 0, 0
                 run_sum[k] += feet[n, k]
                 mean = run_sum[k] / (n - run_start[k] + 1)
                 if np.linalg.norm(feet[n, k] - mean) > self.max_spread_m:
                     rejected[k] = True  # the flag stayed on while the foot moved: not a plant
+                back = max(run_start[k], n - speed_span)
+                if n > back:
+                    timed[k] += 1
+                    fast[k] += np.linalg.norm(feet[n, k] - feet[back, k]) > self.max_speed_m_s * (n - back) * self.dt
                 lo = max(run_start[k], n - self.lag - self.history)
-                if rejected[k]:
+                if rejected[k] or 2 * fast[k] > timed[k]:
                     foot_w[k, lo:n + 1] = 0.0
                 else:
                     foot[k, :, lo:n + 1] = mean[:, None]

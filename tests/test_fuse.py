@@ -309,3 +309,40 @@ def test_the_report_keeps_the_runner_up_peaks_and_the_offset_uncertainty():
     assert sync["confidence"] >= 0.94 and sync["offset_uncertainty_s"] < 0.010
     assert isinstance(sync["runner_up_peaks"], list) and all(p["correlation"] < sync["peak_correlation"]
                                                              for p in sync["runner_up_peaks"])
+
+
+def test_contact_targets_drop_a_run_whose_foot_travels_faster_than_a_planted_one_can():
+    from fusion.solve import contact_targets
+
+    time = np.arange(120) / FPS
+    feet = np.zeros((time.size, 4, 3))
+    feet[:, 0, 0] = 0.05 * np.clip(time - 0.5, 0.0, 1.0)  # a heel rolling 5 cm over a 1 s stance: a plant
+    feet[40:49, 1, 2] = np.linspace(0.0, 0.08, 9)  # a toe lifting 8 cm in 9 frames (0.6 m/s): a wrong flag
+    contacts = np.zeros((time.size, 4), bool)
+    contacts[30:90, 0] = True
+    contacts[40:49, 1] = True
+    targets, mask, stats = contact_targets(feet, contacts, time)
+    assert mask[30:90, 0].all() and np.allclose(targets[30:90, 0], feet[30:90, 0].mean(0))
+    assert not mask[:, 1].any()  # only 4 cm from its mean: the spread alone would have kept it
+    assert (stats.runs_used, stats.runs_rejected_spread, stats.runs_rejected_speed) == (1, 0, 1)
+
+
+SWINGING_TOE = slice(575, 585)  # frames where truth_motion(10.0)'s left toe swings at about 1.1 m/s
+
+
+@pytest.mark.parametrize("online", [False, True])
+def test_a_short_contact_flag_on_a_swinging_foot_is_dropped_and_does_not_pin_the_foot(online):
+    t, _, _ = truth_motion(10.0)
+    flags = np.zeros((t.size, 4), bool)
+    flags[SWINGING_TOE, 1] = True  # a flipped flag: the left toe "planted" for 10 frames in mid-swing
+    imu, fits, truth = inputs(10.0, contacts=flags)
+    result = fuse(imu, fits, FuseOptions(offset_s=OFFSET_S, online=online), skeleton=SKELETON)
+    if not online:
+        assert result.report["contacts"]["targets"]["runs_rejected_speed"] == 1
+    flagged = np.isin(np.round((result.motion.time - 50.0 - OFFSET_S) * FPS).astype(int),
+                      np.arange(SWINGING_TOE.start, SWINGING_TOE.stop))
+    assert flagged.sum() >= 8 and np.isnan(result.trace.foot_targets[flagged, 1]).all()
+    # the fused toe follows its swing (pinned to the flag's mean it would sit up to ~8 cm from it)
+    toe = contact_points(result.motion.joints)[flagged, 1]
+    true_toe = contact_points(truth_at(truth, result.motion.time[flagged]))[:, 1]
+    assert np.linalg.norm(toe - true_toe, axis=-1).max() < 0.03
