@@ -819,10 +819,15 @@ def _simulate_imu(truth: Motion, sk: Skeleton, d: InertialDefects, seed: int) ->
     glob = glob @ calib
     # orientation noise, smooth in time, RMS angle noise_deg
     if d.noise_deg > 0:
-        noise = _white_rotvecs(_rng(seed, 2), (n, JOINT_COUNT), 1.0)
-        if d.noise_bandwidth_hz is not None:
+        if d.noise_bandwidth_hz is None:
+            noise = _white_rotvecs(_rng(seed, 2), (n, JOINT_COUNT), 1.0)
+        else:
+            # filtered over a longer draw and cut: filtering at the take's edges (any boundary mode)
+            # makes the ends noisier than the middle (reflect: 1.44x the RMS at frame 0)
             sigma_frames = d.rate_hz / (2 * np.pi * d.noise_bandwidth_hz)
-            noise = gaussian_filter1d(noise, sigma_frames, axis=0, mode="reflect")
+            pad = int(np.ceil(4 * sigma_frames))
+            noise = _white_rotvecs(_rng(seed, 2), (n + 2 * pad, JOINT_COUNT), 1.0)
+            noise = gaussian_filter1d(noise, sigma_frames, axis=0, mode="reflect")[pad:pad + n]
         noise *= d.noise_deg * DEG / np.sqrt(np.mean(np.sum(noise ** 2, axis=-1)))
         glob = glob @ axis_angle_to_matrix(noise)
     local = local_from_global(glob)
