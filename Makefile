@@ -35,6 +35,7 @@ bench: system $(STAMP)
 	$(VPY) benchmarks/sync.py
 	$(VPY) benchmarks/features.py
 	$(VPY) benchmarks/train.py
+	$(VPY) benchmarks/synth.py
 	$(VPY) benchmarks/record.py --duration 30
 
 # Regenerates the shipped recorded streams in data/streams from the project's own simulated body motion.

@@ -1,0 +1,74 @@
+"""Speed of COUCH synthesis (issue 13); prints one JSON object.
+
+The rollout: synth.synthesis.synthesize with the shipped model (jobs.model.SHIPPED_MODEL; the speed
+does not depend on the weights, but a trained model walks, sits and reaches as the loop is meant to
+be exercised) from the standing start 2 m in front of a procedural chair (sim.chairs, seed 0) toward
+two hand contacts on its seat, ``--seconds`` of motion at 30 fps, on one CPU thread
+(torch.set_num_threads(1)), with and without the post-processing IK (synth.ik): frames per second
+of the whole loop (sensors, the three networks' steps, the run-time step, IK), median of ``--runs``.
+Target: >= 200 frames/s (over 6x real time at 30 fps). Without a shipped model the figures are
+absent and the reason is given.
+Usage: python benchmarks/synth.py [--seconds 10] [--runs 3]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import torch
+
+TARGET_FPS = 200.0
+
+
+def rollout_speed(seconds: float, runs: int) -> dict:
+    from jobs.model import SHIPPED_MODEL
+    from sim.chairs import ChairParameters, chair_mesh
+    from synth.chair import ChairMesh
+    from synth.checkpoint import load_checkpoint
+    from synth.ik import post_process_ik
+    from synth.synthesis import ContactGoal, SynthesisRequest, synthesize
+
+    if not SHIPPED_MODEL.exists():
+        return {"skipped": f"no shipped model at {SHIPPED_MODEL}"}
+    networks = load_checkpoint(SHIPPED_MODEL).networks
+    parameters = ChairParameters()
+    chair = ChairMesh(*chair_mesh(parameters), name="benchmark chair")
+    seat = parameters.seat_height_m
+    goal = ContactGoal((0.1, -0.2, seat), (0.1, 0.2, seat))
+    request = SynthesisRequest(chair, (goal,), seconds=seconds, seed=0)
+    synthesize(networks, SynthesisRequest(chair, (goal,), seconds=0.5, seed=0))  # warm-up
+    out = {}
+    for name, post in (("with_ik", post_process_ik), ("without_ik", None)):
+        rates = []
+        for _ in range(runs):
+            start = time.perf_counter()
+            result = synthesize(networks, request, post_process=post)
+            rates.append(result.motion.frame_count / (time.perf_counter() - start))
+        rates.sort()
+        out[name] = {"frames": result.motion.frame_count, "frames_per_s_median": round(rates[len(rates) // 2], 1),
+                     "frames_per_s_runs": [round(r, 1) for r in rates]}
+    out["target_fps"] = TARGET_FPS
+    out["meets_target"] = out["with_ik"]["frames_per_s_median"] >= TARGET_FPS
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=10.0, help="seconds synthesized per run")
+    parser.add_argument("--runs", type=int, default=3)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    result = {"benchmark": "synth", "torch_threads": 1, "rollout": rollout_speed(args.seconds, args.runs),
+              "machine": platform.machine(), "processor": platform.processor() or None,
+              "python": platform.python_version(), "torch": torch.__version__}
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
