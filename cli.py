@@ -70,6 +70,8 @@ EXAMPLES = {
             "--png out/eval/rollouts.png --sequences 10 --seconds 20 --seed 1",
     "extend": "python cli.py extend take.npz --chair chair.ply --contacts \"right_hand=0.1,-0.25,0.45\" --seconds 6 "
               "--out out/take-extended.npz",
+    "fill": "python cli.py fill take.npz --from 12.4 --to 14.1 --out out/take-filled.npz\n"
+            "  python cli.py fill take.npz --invalid --chair chair.ply --chair-pose pose.json --out out/take-filled.npz",
     "demo": "python cli.py demo\n  python cli.py demo --out /tmp/demo.mcap",
 }
 
@@ -294,6 +296,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("motion", type=Path, metavar="MOTION", help="the recording (any body file `convert` reads)")
     chair_options(p)
 
+    p = job("fill", "Replace the frames of a recording between two times, or every run of invalid frames, by COUCH "
+                    "synthesis that leaves the frame before and arrives at the frame after (every joint within 2 cm "
+                    "and 5 deg); every other frame is written back bit for bit.")
+    p.add_argument("motion", type=Path, metavar="MOTION", help="the recording (any body file `convert` reads)")
+    p.add_argument("--from", dest="from_", type=float, metavar="T0", help="the gap's first time (s, the take's clock)")
+    p.add_argument("--to", type=float, metavar="T1", help="the gap's last time (s): frames with T0 <= time <= T1 are replaced")
+    p.add_argument("--invalid", action="store_true",
+                   help="fill every run of invalid frames instead, each from the valid frame before it to the one after")
+    p.add_argument("--chair", type=Path, metavar="MESH",
+                   help="the chair in the scene (a triangle mesh in metres, z up; default: none, an empty room)")
+    p.add_argument("--chair-frame", choices=("estimate", "mesh"), default="estimate",
+                   help="the chair frame: estimated from the geometry (default) or the mesh's own coordinates")
+    p.add_argument("--chair-pose", type=Path, metavar="POSE",
+                   help="the chair's pose in the scene (.json or .npz, mesh -> scene; default: the mesh's coordinates)")
+    p.add_argument("--out", required=True, type=Path, metavar="OUT.npz", help="the Motion written")
+    p.add_argument("--ckpt", type=Path, metavar="CKPT", help="a checkpoint of the networks (default: the shipped model)")
+    p.add_argument("--no-ik", action="store_true",
+                   help="bridge with the networks' frames without the post-processing IK (pelvis, feet, hands)")
+
     p = job("eval", "The COUCH evaluation (the supplementary's table 3) on a dataset folder's test split: COUCH "
                     "against PoseNet and PoseNet+, foot skating, penetration and distance to contact, beside the "
                     "paper's numbers; JSON results and a PNG of example rollouts.")
@@ -316,7 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
 # job name -> its module in jobs/ (imported when run, so that `--help` and light jobs load little)
 JOBS = {name: f"jobs.{name}" for name in ("devices", "decode", "record", "inspect", "calibrate", "convert",
                                           "fuse", "replay", "dataset", "train", "model",
-                                          "synth", "extend", "eval", "demo")}
+                                          "synth", "extend", "fill", "eval", "demo")}
 
 
 def run_job(args: argparse.Namespace) -> int:

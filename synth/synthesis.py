@@ -26,13 +26,17 @@ The loop, per frame t (its state, in the scene, and its three inputs):
    - goal keys eased from frame t's goal toward the predicted one: per key k the weight
      ((5 k + 1) / 61) ** 2 (the published TimeSeries.GetWeight1byN1(sample, 2)) times the network
      control of the command (``network_control``: 0.1 idle, 0.25 walk, 0.9 sit, the published
-     runtime's per-signal NetworkControl). The command here is always the goal G below, sit: 0.9.
+     runtime's per-signal NetworkControl). The command is the goal G below: its actions at the
+     current key (sit, 0.9, for the chair's sitting goal).
 4. synth.rollout.next_inputs with frame t + 1's hand targets -> frame t + 1's state, body and inputs.
 
 The goal G (PoseNet's G input) at run time is the chair's sitting goal, written as
 synth.features.goals writes it for a seated take (the chair frame's origin with the chair's forward
 axis, action sit) at all 13 keys; it replaces the start state's own goal, so the first frame's
-inputs already ask for the chair. From there the goal evolves as step 3 eases it.
+inputs already ask for the chair. From there the goal evolves as step 3 eases it. A caller may give
+another goal instead (``SynthesisRequest.goal``, a ``RuntimeGoal``: a scene position, a facing and
+the idle, walk, sit weights), held at all 13 keys in its place, e.g. where a recording goes next
+and what it does there (jobs/fill.py); its actions are then the command.
 
 Hand targets and the series of goals. Every goal of the request (``ContactGoal``) holds a point per
 hand in the chair frame, None (ContactNet proposes it) or FREE (that hand has none). The points go
@@ -44,7 +48,9 @@ runtime's "Sit > 0.1", and the features' rule: hand targets from the first seate
 synth.labels); before, the hands have no target, as in every training take before it sits. Once
 active they stay. The series moves on when every hand of the current goal is within REACH_M (0.2 m,
 couch.md) of its target (``goal_reached``): the next frame gets the next goal's targets; the last
-goal stays. The report gives the frame each goal was reached at.
+goal stays. The report gives the frame each goal was reached at. An empty series (``contacts=()``)
+gives no hand a target at any frame, as in a training take without hand contacts: the goal alone
+drives the run.
 
 Starts. A recorded Motion's LAST frame starts the rollout: its last START_WINDOW_S seconds are put on
 a 30 fps grid that ends exactly at its last frame (Motion.at_times; sliced as it is when already at
@@ -232,6 +238,51 @@ def _goal(value, index: int) -> ContactGoal:
                      f"{type(value).__name__}")
 
 
+def _goal_vector(value, what: str) -> np.ndarray:
+    """A RuntimeGoal part: a finite (3,) vector (read-only float64)."""
+    try:
+        v = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise UsageError(f"the goal's {what} must be three numbers, not {type(value).__name__}") from None
+    if v.shape != (3,):
+        raise UsageError(f"the goal's {what} must be three numbers, not shape {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise InputError(f"the goal's {what} is not finite: {v.tolist()}")
+    v.setflags(write=False)
+    return v
+
+
+@dataclass(frozen=True)
+class RuntimeGoal:
+    """The run-time goal G a caller gives instead of the chair's sitting goal (module docstring), in
+    the scene. position (3,) m: where to go, as synth.features.goals writes it (the root, on the
+    floor, of the frame the person ends up in; the chair frame's origin for sitting); direction (3,):
+    the facing to arrive with (any length with a part on the ground); actions (3,): the idle, walk,
+    sit weights in [0, 1] with a positive sum (the features write them one-hot), which are also the
+    command (``network_control``). It is held at all 13 keys of the start frame (``keys``)."""
+
+    position: object
+    direction: object
+    actions: object
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "position", _goal_vector(self.position, "position"))
+        object.__setattr__(self, "direction", _goal_vector(self.direction, "direction"))
+        object.__setattr__(self, "actions", _goal_vector(self.actions, "actions"))
+        if np.linalg.norm(self.direction[:2]) < FLAT_M:
+            raise UsageError(f"the goal's direction {self.direction.tolist()} is vertical, so it gives no facing on "
+                             f"the ground")
+        a = self.actions
+        if np.any(a < 0) or np.any(a > 1) or a.sum() <= 0:
+            raise UsageError(f"the goal's actions must be {len(STYLES)} weights (idle, walk, sit) in [0, 1] with a "
+                             f"positive sum, not {a.tolist()}")
+
+    def keys(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(positions, directions, actions) (13, 3) scene: the goal at every key, as ``sitting_goal``."""
+        return tuple(np.repeat(np.asarray(a)[None], KEY_COUNT, axis=0) for a in (self.position, self.direction,
+                                                                                 self.actions))
+
+
 @dataclass(frozen=True)
 class SynthesisRequest:
     """What to synthesize.
@@ -240,9 +291,11 @@ class SynthesisRequest:
     the scene frame is the chair frame); chair_pose, when given, replaces that placement. contacts:
     the series of ContactGoal (or (right, left) pairs) in the chair frame, reached in order. start: a
     recorded Motion in the scene whose LAST frame starts the rollout, or None for the standing start.
-    seconds: the length of the synthesized motion (> 0; round(seconds * 30) frames, at least one).
-    seed: ContactNet's draws. skeleton: the character's (None: the recording's, by inverting its FK,
-    body.retarget.skeleton_from_motion; without a recording skeleton_from_height(1.75)).
+    An empty series (()) gives no hand a target. seconds: the length of the synthesized motion (> 0;
+    round(seconds * 30) frames, at least one). seed: ContactNet's draws. skeleton: the character's
+    (None: the recording's, by inverting its FK, body.retarget.skeleton_from_motion; without a
+    recording skeleton_from_height(1.75)). goal: the run-time goal G (a RuntimeGoal in the scene;
+    None: the chair's sitting goal, ``sitting_goal``).
     """
 
     chair: ChairMesh
@@ -252,6 +305,7 @@ class SynthesisRequest:
     seed: int = 0
     chair_pose: RigidTransform | None = None
     skeleton: Skeleton | None = None
+    goal: RuntimeGoal | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.chair, ChairMesh):
@@ -263,8 +317,8 @@ class SynthesisRequest:
             object.__setattr__(self, "chair", replace(self.chair, placement=self.chair_pose))
         if isinstance(self.contacts, ContactGoal):
             object.__setattr__(self, "contacts", (self.contacts,))
-        if not isinstance(self.contacts, Sequence) or isinstance(self.contacts, str) or not self.contacts:
-            raise UsageError("contacts must be a series of at least one contact goal")
+        if not isinstance(self.contacts, Sequence) or isinstance(self.contacts, str):
+            raise UsageError("contacts must be a series of contact goals (empty: no hand has a target)")
         object.__setattr__(self, "contacts", tuple(_goal(g, i) for i, g in enumerate(self.contacts)))
         if self.start is not None and not isinstance(self.start, Motion):
             raise UsageError(f"the start must be a body.motion.Motion or None (standing), not {type(self.start).__name__}")
@@ -275,6 +329,9 @@ class SynthesisRequest:
             raise UsageError(f"the seed must be an integer >= 0, not {self.seed!r}")
         if self.skeleton is not None and not isinstance(self.skeleton, Skeleton):
             raise UsageError(f"the skeleton must be a body.skeleton.Skeleton, not {type(self.skeleton).__name__}")
+        if self.goal is not None and not isinstance(self.goal, RuntimeGoal):
+            raise UsageError(f"the goal must be a RuntimeGoal or None (the chair's sitting goal), not "
+                             f"{type(self.goal).__name__}")
 
     @property
     def frames(self) -> int:
@@ -763,11 +820,13 @@ def sits(sit_weight: float) -> bool:
     return bool(sit_weight > SIT_ACTIVATION)
 
 
-def start_rollout(extractor: FeatureExtractor, motion: Motion, targets: np.ndarray) -> tuple[RolloutState, bool]:
+def start_rollout(extractor: FeatureExtractor, motion: Motion, targets: np.ndarray, *,
+                  goal: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> tuple[RolloutState, bool]:
     """(the state of ``motion``'s last frame, whether the targets are active there): the recording's
     window (``recording_window``), its last frame's hand targets the run's ``targets`` (2, 3) chair
     frame where that frame is seated (sit style above SIT_ACTIVATION) and none where not, its goal
-    the chair's sitting goal (``sitting_goal``)."""
+    ``goal`` ((13, 3) positions, directions, actions in the scene; None: the chair's sitting goal,
+    ``sitting_goal``)."""
     window = recording_window(motion)
     last = window.frame_count - 1
     check_start_outside(extractor.chair, window.joints[last])
@@ -778,7 +837,7 @@ def start_rollout(extractor: FeatureExtractor, motion: Motion, targets: np.ndarr
     if not active:
         take = recorded_take(extractor, window, hand_targets=np.full_like(given, np.nan))
     state = start_state(take, last)
-    position, direction, actions = sitting_goal(extractor.chair)
+    position, direction, actions = sitting_goal(extractor.chair) if goal is None else goal
     pose = replace(state.pose, goal_position=position, goal_direction=direction, goal_actions=actions)
     return RolloutState(pose, state.control), active
 
@@ -849,6 +908,10 @@ class _Series:
     def goal(self) -> int:
         return self.order[self.position]
 
+    def goal_targets(self) -> np.ndarray:
+        """(2, 3) chair frame: the current goal's targets, active or not (NaN: an empty series)."""
+        return self.targets[self.goal] if self.order else np.full((len(HANDS), 3), np.nan)
+
     def chair_targets(self) -> np.ndarray:
         """(2, 3) chair frame: the current goal's targets when active, else NaN."""
         return self.targets[self.goal] if self.active else np.full((len(HANDS), 3), np.nan)
@@ -883,7 +946,10 @@ def synthesize(networks, request: SynthesisRequest, *, settings: FeatureSettings
             raise UsageError("a contact is to be sampled, but the networks hold no ContactNet")
         generator = torch.Generator().manual_seed(int(request.seed))
         sampled = sample_contacts(contactnet, extractor, len(request.contacts), generator)
-    targets, outcomes = resolve_contacts(chair, request.contacts, sampled)
+    if request.contacts:
+        targets, outcomes = resolve_contacts(chair, request.contacts, sampled)
+    else:  # no hand has a target
+        targets, outcomes = np.full((0, len(HANDS), 3), np.nan), ()
     kept = np.all(np.isfinite(targets), axis=-1).any(axis=-1)  # (G,)
     series = _Series(targets, [int(g) for g in np.flatnonzero(kept)])
     messages = [o.message for o in outcomes if o.message]
@@ -898,11 +964,13 @@ def synthesize(networks, request: SynthesisRequest, *, settings: FeatureSettings
         recent = int(np.searchsorted(request.start.time, request.start.time[-1] - START_WINDOW_S))
         skeleton = request.skeleton or skeleton_from_motion(frames_of(request.start, slice(recent, None)))
         start_motion, start_kind, start_time = request.start, "recorded", float(request.start.time[-1])
-    state, series.active = start_rollout(extractor, start_motion, series.targets[series.goal])
+    goal = sitting_goal(chair) if request.goal is None else request.goal.keys()
+    state, active = start_rollout(extractor, start_motion, series.goal_targets(), goal=goal)
+    series.active = active and bool(series.order)  # an empty series has nothing to activate
     if control != "controlnet":
         state = RolloutState(state.pose, baseline_control(state.control, state.pose.root_rotation, control))
     inputs = frame_inputs(extractor, state)
-    command = sitting_goal(chair)[2][CURRENT_KEY]
+    command = goal[2][CURRENT_KEY]
 
     n = request.frames
     poses, trans = np.empty((n, 3 * JOINT_COUNT)), np.empty((n, 3))
@@ -920,7 +988,7 @@ def synthesize(networks, request: SynthesisRequest, *, settings: FeatureSettings
                             posenet.normalise_gating(torch.from_numpy(inputs.gating)[None]))
             predicted = posenet.denormalise_output(p_out.prediction)[0].double().numpy()
             blended = runtime_blend(layouts, state, predicted, command)
-            if not series.active and sits(blended[sit_styles]):
+            if not series.active and series.order and sits(blended[sit_styles]):
                 series.active = True
             if series.active:
                 series.active_frame.setdefault(series.goal, f)
