@@ -6,8 +6,9 @@ be exercised) from the standing start 2 m in front of a procedural chair (sim.ch
 two hand contacts on its seat, ``--seconds`` of motion at 30 fps, on one CPU thread
 (torch.set_num_threads(1)), with and without the post-processing IK (synth.ik): frames per second
 of the whole loop (sensors, the three networks' steps, the run-time step, IK), median of ``--runs``.
-Target: >= 200 frames/s (over 6x real time at 30 fps). Without a shipped model the figures are
-absent and the reason is given.
+Target: >= 200 frames/s (over 6x real time at 30 fps). The fill: seconds to bridge a 2 s gap in a
+60 fps procedural take (target < 1 s). Without a shipped model the figures are absent and the
+reason is given.
 Usage: python benchmarks/synth.py [--seconds 10] [--runs 3]
 """
 from __future__ import annotations
@@ -58,6 +59,33 @@ def rollout_speed(seconds: float, runs: int) -> dict:
     return out
 
 
+def fill_speed(runs: int) -> dict:
+    """Seconds for jobs.fill.fill_motion to bridge a 2 s gap (issue 13: under 1 s) in the approach of
+    the procedural sitting capture (sim.capture.sitting_motion, 20 s at 60 fps, seed 3, its chair),
+    with the shipped model and the post-processing IK, median of ``runs``."""
+    from jobs.fill import fill_motion, gap_between
+    from jobs.model import SHIPPED_MODEL
+    from sim.capture import sitting_motion
+    from synth.checkpoint import load_checkpoint
+    from synth.ik import post_process_ik
+    from tests.test_features import box_chair
+
+    if not SHIPPED_MODEL.exists():
+        return {"skipped": f"no shipped model at {SHIPPED_MODEL}"}
+    networks = load_checkpoint(SHIPPED_MODEL).networks
+    motion = sitting_motion(20.0, fps=60, seed=3)
+    gap = gap_between(motion, 4.0, 6.0)
+    times = []
+    for _ in range(runs):
+        start = time.perf_counter()
+        fill_motion(networks, motion, [gap], box_chair(), post_process=post_process_ik)
+        times.append(time.perf_counter() - start)
+    times.sort()
+    median = times[len(times) // 2]
+    return {"gap_s": 2.0, "recording_fps": 60, "seconds_median": round(median, 3),
+            "seconds_runs": [round(t, 3) for t in times], "target_s": 1.0, "meets_target": median < 1.0}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0, help="seconds synthesized per run")
@@ -65,6 +93,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     result = {"benchmark": "synth", "torch_threads": 1, "rollout": rollout_speed(args.seconds, args.runs),
+              "fill_2s_gap": fill_speed(args.runs),
               "machine": platform.machine(), "processor": platform.processor() or None,
               "python": platform.python_version(), "torch": torch.__version__}
     print(json.dumps(result))
