@@ -88,14 +88,10 @@ def extend_motion(recorded: Motion, synthesized: Motion) -> tuple[Motion, np.nda
 
 def run(args) -> int:
     from ingest.motion_files import read_motion
-    from jobs.synth import contact_goals, load_chair, load_networks
+    from jobs.synth import checked_output, contact_goals, load_chair, load_networks
     from synth.ik import post_process_ik
 
-    if args.seconds is not None and not args.seconds > 0:
-        raise UsageError(f"--seconds must be positive, not {args.seconds}")
-    out = Path(args.out)
-    if out.suffix.lower() != ".npz":
-        raise UsageError(f"--out must be a .npz (a Motion), not {out.name}")
+    out = checked_output(args)
     recorded = read_motion(Path(args.motion))
     chair, chair_info = load_chair(Path(args.chair), args.chair_frame, args.chair_pose)
     networks, ckpt = load_networks(args.ckpt)

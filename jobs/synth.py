@@ -156,12 +156,19 @@ def save_result(result, out: Path) -> None:
                  contact_label_names=np.array(LABELS), hand_targets=result.hand_targets)
 
 
-def run(args) -> int:
+def checked_output(args) -> Path:
+    """--out as a path, after the checks every synthesis job makes before any work: a .npz (a
+    Motion) and a positive --seconds."""
     if args.seconds is not None and not args.seconds > 0:
         raise UsageError(f"--seconds must be positive, not {args.seconds}")
     out = Path(args.out)
     if out.suffix.lower() != ".npz":
         raise UsageError(f"--out must be a .npz (a Motion), not {out.name}")
+    return out
+
+
+def run(args) -> int:
+    out = checked_output(args)
     chair, chair_info = load_chair(Path(args.chair), args.chair_frame, args.chair_pose)
     goals = contact_goals(args.contacts, chair)
     start = None
@@ -186,4 +193,4 @@ def run(args) -> int:
     return 0
 
 
-__all__ = ["HANDS", "contact_goals", "load_chair", "parse_contacts", "run", "static_pose"]
+__all__ = ["HANDS", "checked_output", "contact_goals", "load_chair", "parse_contacts", "run", "static_pose"]

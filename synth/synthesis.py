@@ -191,16 +191,21 @@ def _hand_point(value, what: str):
         return value
     if isinstance(value, str):
         raise UsageError(f"{what} must be a point (x, y, z), None (sampled) or {FREE!r}, not {value!r}")
+    return _vector3(value, what)
+
+
+def _vector3(value, what: str) -> np.ndarray:
+    """A finite (3,) vector as a read-only float64 array (a point, a direction, action weights)."""
     try:
-        p = np.array(value, dtype=np.float64)
+        v = np.array(value, dtype=np.float64)
     except (TypeError, ValueError):
-        raise UsageError(f"{what} must be a point (x, y, z) in metres, not {type(value).__name__}") from None
-    if p.shape != (3,):
-        raise UsageError(f"{what} must be one point (x, y, z), not shape {p.shape}")
-    if not np.all(np.isfinite(p)):
-        raise InputError(f"{what} is not a finite point: {p.tolist()}")
-    p.setflags(write=False)
-    return p
+        raise UsageError(f"{what} must be three numbers (x, y, z), not {type(value).__name__}") from None
+    if v.shape != (3,):
+        raise UsageError(f"{what} must be three numbers (x, y, z), not shape {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise InputError(f"{what} is not finite: {v.tolist()}")
+    v.setflags(write=False)
+    return v
 
 
 @dataclass(frozen=True)
@@ -238,20 +243,6 @@ def _goal(value, index: int) -> ContactGoal:
                      f"{type(value).__name__}")
 
 
-def _goal_vector(value, what: str) -> np.ndarray:
-    """A RuntimeGoal part: a finite (3,) vector (read-only float64)."""
-    try:
-        v = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise UsageError(f"the goal's {what} must be three numbers, not {type(value).__name__}") from None
-    if v.shape != (3,):
-        raise UsageError(f"the goal's {what} must be three numbers, not shape {v.shape}")
-    if not np.all(np.isfinite(v)):
-        raise InputError(f"the goal's {what} is not finite: {v.tolist()}")
-    v.setflags(write=False)
-    return v
-
-
 @dataclass(frozen=True)
 class RuntimeGoal:
     """The run-time goal G a caller gives instead of the chair's sitting goal (module docstring), in
@@ -266,9 +257,9 @@ class RuntimeGoal:
     actions: object
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "position", _goal_vector(self.position, "position"))
-        object.__setattr__(self, "direction", _goal_vector(self.direction, "direction"))
-        object.__setattr__(self, "actions", _goal_vector(self.actions, "actions"))
+        object.__setattr__(self, "position", _vector3(self.position, "the goal's position"))
+        object.__setattr__(self, "direction", _vector3(self.direction, "the goal's direction"))
+        object.__setattr__(self, "actions", _vector3(self.actions, "the goal's actions"))
         if np.linalg.norm(self.direction[:2]) < FLAT_M:
             raise UsageError(f"the goal's direction {self.direction.tolist()} is vertical, so it gives no facing on "
                              f"the ground")
