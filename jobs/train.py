@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -93,23 +94,45 @@ def write_loss_plot(path: Path, history, title: str) -> None:
 
 
 class _Progress:
-    """A tqdm bar over the batches of this call's epochs, on stderr, with the latest losses."""
+    """A tqdm bar over the batches of this call's epochs, on stderr, with the latest losses. Where
+    stderr is not a terminal (a run under nohup, a batch queue) tqdm draws nothing: then one plain
+    line every ``line_every_s`` seconds says the epoch, batches done, rate, loss and ETA instead."""
 
-    def __init__(self, network: str) -> None:
+    def __init__(self, network: str, line_every_s: float = 60.0, clock=time.monotonic, stream=None) -> None:
         self.network, self.bar, self.postfix, self.last = network, None, {}, 0
+        self.line_every_s, self.clock, self.stream = line_every_s, clock, stream
+        self.done = self.total = 0
+        self.started = self.last_line = 0.0
+        self.loss = float("nan")
 
     def start(self, first: int, last: int, batches: int) -> None:
         from tqdm import tqdm
 
         self.last = last
-        self.bar = tqdm(total=(last - first) * batches, desc=self.network, unit="batch", file=sys.stderr,
+        self.stream = self.stream if self.stream is not None else sys.stderr
+        self.total = (last - first) * batches
+        self.bar = tqdm(total=self.total, desc=self.network, unit="batch", file=self.stream,
                         dynamic_ncols=True, disable=None)
         self.postfix = {"epoch": f"{first + 1}/{last}"}
+        self.started = self.last_line = self.clock()
 
     def step(self, losses: dict[str, float]) -> None:
+        self.done += 1
+        self.loss = losses["loss"]
         self.postfix["loss"] = f"{losses['loss']:.4g}"
         self.bar.set_postfix(self.postfix, refresh=False)
         self.bar.update(1)
+        if self.bar.disable and self.clock() - self.last_line >= self.line_every_s:
+            self.line()
+
+    def line(self) -> None:
+        """One progress line (the bar's content) for a stream that is not a terminal."""
+        now = self.clock()
+        self.last_line = now
+        rate = self.done / (now - self.started) if now > self.started else 0.0
+        eta = (self.total - self.done) / rate if rate > 0 else float("nan")
+        print(f"{self.network}: epoch {self.postfix['epoch']}, batch {self.done:,} of {self.total:,}, "
+              f"{rate:.2f} batches/s, loss {self.loss:.4g}, ETA {eta / 60:.1f} min", file=self.stream, flush=True)
 
     def epoch(self, epoch: int, record: dict, last: int) -> None:
         self.postfix["epoch"] = f"{min(epoch + 2, last)}/{last}"

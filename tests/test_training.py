@@ -224,3 +224,25 @@ def test_the_teacher_forcing_logged_per_epoch_follows_the_schedule_and_the_feedb
     assert load_checkpoint(run.checkpoint).training.teacher_forcing == teacher_forcing_probability(4, config.controlnet)
     lrs = [e["lr"] for e in run.history]
     assert lrs[0] == 1e-3 and lrs == sorted(lrs, reverse=True) and lrs[-1] > 5e-6
+
+
+def test_progress_writes_a_plain_line_every_interval_where_stderr_is_not_a_terminal():
+    import io
+
+    from jobs.train import _Progress
+
+    now = [0.0]
+    stream = io.StringIO()  # not a terminal: tqdm draws nothing there
+    progress = _Progress("posenet", line_every_s=60.0, clock=lambda: now[0], stream=stream)
+    progress.start(0, 2, 100)
+    for _ in range(50):
+        now[0] += 1.0  # one batch a second
+        progress.step({"loss": 0.25})
+    assert "batch" not in stream.getvalue()  # 50 s: no line yet
+    for _ in range(20):
+        now[0] += 1.0
+        progress.step({"loss": 0.125})
+    lines = stream.getvalue().splitlines()
+    assert len(lines) == 1
+    assert lines[0] == "posenet: epoch 1/2, batch 60 of 200, 1.00 batches/s, loss 0.125, ETA 2.3 min"
+    progress.close()
