@@ -26,7 +26,7 @@ random direction) and the arms, posed by IK on top of the channels' hanging arms
   shoulder-hand line and the touch's arc are chosen from a few candidates, the most natural first
   (elbow back and a little out, no arc), as the first whose upper arm, forearm and hand keep out of
   the chair (exact distances to sim.chairs' parts, the flesh ARM_FLESH_M, _flesh). So the arms stay out
-  of the seat, the armrests and the backrest: synth.contact's arm capsules at most 1.8 cm in over
+  of the seat, the armrests and the backrest: body.capsules' arm capsules at most 1.8 cm in over
   seeds 0-139 of every type, deepest on touches (the palm's flesh on the surface), the whole body at
   most 2 cm (tests/test_interactions.py); the pose is the channels' own wherever no blend is on.
 
@@ -43,6 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from body.capsules import REFERENCE_HEIGHT_M, capsule_radius
 from body.motion import Motion
 from body.skeleton import JOINT_INDEX, Skeleton, forward_kinematics, skeleton_from_height
 from core.errors import UsageError
@@ -84,6 +85,8 @@ ARMREST_AHEAD_M = 0.10
 # it, and the hand would lie along the top's edge or pass the shoulder on the way
 BACK_TOP_BELOW_SHOULDER_M = 0.15
 SOURCE_INTERACTION = "sim.interactions"
+THIGH_RADIUS_M = capsule_radius("right_hip", "right_knee")  # body.capsules' thigh and shin
+SHIN_RADIUS_M = capsule_radius("right_knee", "right_ankle")
 THIGH_SHIN_MARGIN_M = -0.01  # the thigh and shin capsules may touch the seat's front edge 1 cm deep (soft tissue)
 THIGH_TOP_M = 0.08  # a resting hand joint this far above the femur: the thigh's upper flesh (6.5 cm) and the palm
 REST_SHARE = (0.45, 0.65)  # drawn per hand: where along the thigh (hip 0, knee 1) it rests
@@ -93,10 +96,12 @@ REST_CLEARANCE_M = 0.065
 REST_IN = (0.0, 0.55)  # the hands go to the thighs over this part of the sit-down, while the pelvis is high,
 REST_OUT = (0.6, 1.0)  # and leave them over this part of the stand-up, once it is high again
 # The flesh the generator keeps out of the chair round the upper arm, forearm and hand of a person of
-# FLESH_HEIGHT_M, scaled with the skeleton's height as synth.contact scales its capsules (4, 3, 2.5 cm; sim may
-# not import synth): half a centimetre over them, so the project's measure finds the arms clear.
-ARM_FLESH_M = (0.045, 0.035, 0.03)
-FLESH_HEIGHT_M = 1.75
+# FLESH_HEIGHT_M: body.capsules' arm capsules (the project's penetration measure) half a centimetre over,
+# so that measure finds the arms clear; scaled with the skeleton's height as capsule_radii scales them.
+ARM_FLESH_MARGIN_M = 0.005
+ARM_FLESH_M = tuple(capsule_radius(a, b) + ARM_FLESH_MARGIN_M for a, b in (
+    ("right_shoulder", "right_elbow"), ("right_elbow", "right_wrist"), ("right_wrist", "right_hand")))
+FLESH_HEIGHT_M = REFERENCE_HEIGHT_M
 ARM_SAMPLES = 5  # points per bone for that check
 ARM_CHECK_STRIDE = 2  # that check on every second frame of the rest pose (slow), on every frame of a touch
 ARM_NEAR_M = 0.06  # a hand goal is kept this much farther from the shoulder than the folded arm reaches
@@ -191,7 +196,7 @@ class _InteractionScript(_Script):
     def _feet_clearing_seat(self, x_seat: float) -> float | None:
         """x of the feet in front of the chair for a pelvis at ``x_seat``: the nearest (from 10 cm
         before the seat's front edge) at which the seated thigh passes over the front edge and the
-        shin in front of it by their capsules' radii (5.5 and 4.5 cm) plus THIGH_SHIN_MARGIN_M (a
+        shin in front of it by their capsules' radii (THIGH_RADIUS_M, SHIN_RADIUS_M) plus THIGH_SHIN_MARGIN_M (a
         high seat needs the feet farther forward); None where no place in reach does. The sagittal
         two-bone geometry of the seated leg, as pose_body solves it."""
         p, b = self.params, self.b
@@ -210,7 +215,7 @@ class _InteractionScript(_Script):
                 continue
             thigh_z = hip[1] + (knee[1] - hip[1]) * (front - hip[0]) / (knee[0] - hip[0])
             shin = _segment_distance(np.array([front, top]), knee, ankle)
-            if thigh_z - top >= 0.055 + THIGH_SHIN_MARGIN_M and shin >= 0.045 + THIGH_SHIN_MARGIN_M:
+            if thigh_z - top >= THIGH_RADIUS_M + THIGH_SHIN_MARGIN_M and shin >= SHIN_RADIUS_M + THIGH_SHIN_MARGIN_M:
                 return float(x)
         return None
 

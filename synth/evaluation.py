@@ -73,6 +73,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from body.capsules import CAPSULES
 from body.contacts import contact_points
 from body.motion import Motion
 from body.retarget import skeleton_from_motion
@@ -82,7 +83,7 @@ from core.errors import InputError, UsageError
 from fusion.metrics import foot_slide_speed_cm_s
 from ingest.dataset_files import DatasetSequence
 from synth.chair import ChairMesh
-from synth.contact import CAPSULES, PENETRATION_TOLERANCE_M, capsule_penetration, project_contacts
+from synth.contact import PENETRATION_TOLERANCE_M, capsule_penetration, project_contacts
 from synth.features import HAND_JOINTS
 from synth.labels import LABELS, interaction_labels
 from synth.layout import HANDS, SERIES_FPS

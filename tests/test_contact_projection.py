@@ -6,12 +6,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from body.capsules import CAPSULES, capsule_radii
 from body.skeleton import skeleton_from_height
 from core.errors import InputError, UsageError
 from fusion.align import RigidTransform, yaw_matrix
 from sim.capture import Chair, sitting_motion
 from synth.chair import ChairMesh, box_mesh, merge_meshes
-from synth.contact import CAPSULES, PROJECTION_RADIUS_M, capsule_penetration, capsule_radii, project_contacts
+from synth.contact import PROJECTION_RADIUS_M, capsule_penetration, project_contacts
 
 SEAT = ([-0.25, -0.25, 0.40], [0.25, 0.25, 0.45])
 

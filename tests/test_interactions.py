@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from body.capsules import CAPSULES
 from body.skeleton import JOINT_INDEX, forward_kinematics, skeleton_from_height
 from core.errors import UsageError
 from fusion.metrics import foot_skating_cm
@@ -17,7 +18,7 @@ from sim.interactions import (
     interaction_counts,
 )
 from synth.chair import ChairMesh
-from synth.contact import CAPSULES, capsule_penetration
+from synth.contact import capsule_penetration
 from synth.labels import interaction_labels
 
 SEEDS = range(6)
