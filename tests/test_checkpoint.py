@@ -333,3 +333,25 @@ def test_pack_refuses_a_file_without_a_run_of_the_network_and_other_layouts(tmp_
         pack_networks({"controlnet": path, "posenet": other}, tmp_path / "x.safetensors")
     assert cli.main(["model", "pack", "--out", str(tmp_path / "y.safetensors")]) == 2
     assert "at least one of --contactnet" in capsys.readouterr().err
+
+
+# ---- the shipped model ---------------------------------------------------------------------------
+def test_the_shipped_model_holds_the_three_paper_networks_in_half_precision_within_48_mb():
+    path = jobs.model.SHIPPED_MODEL
+    assert path.stat().st_size <= 48e6
+    ckpt = load_checkpoint(path)
+    paper = CouchConfig.paper()
+    assert set(ckpt.networks) == {"contactnet", "controlnet", "posenet"} and ckpt.dtype == "float16"
+    assert ckpt.layout_version == paper.layouts().version
+    for name in ckpt.networks:
+        assert getattr(ckpt.config, name) == getattr(paper, name), name  # the paper's sizes, not a smaller net
+        run = ckpt.runs[name]
+        assert run.training.epoch >= 1 and run.provenance is not None and run.training.settings["network"] == name
+    assert sum(parameter_count(m) for m in ckpt.networks.values()) == 22_069_266
+
+
+def test_model_info_without_a_path_describes_the_shipped_model(capsys):
+    assert cli.main(["model", "info"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["checkpoint"] == str(jobs.model.SHIPPED_MODEL) and info["dtype"] == "float16"
+    assert all(info["networks"][n]["training"]["epoch"] >= 1 for n in ("contactnet", "controlnet", "posenet"))
