@@ -357,11 +357,6 @@ def goals(chair: ChairMesh, seated: np.ndarray, style: np.ndarray, root_position
 
 
 # ---- laying blocks out --------------------------------------------------------------------------------
-def _sub_layout(layout: Layout, name: str) -> Layout:
-    """The top-level block ``name`` of ``layout`` as a layout of its own (paths keep its name)."""
-    return Layout(f"{layout.name}: {name}", (layout.block(name),))
-
-
 def lay_out(layout: Layout, values: dict[str, np.ndarray], frames: int) -> np.ndarray:
     """{dotted path: (frames, ...) values} -> (frames, layout.total) float32, each value written onto
     ``layout.indices(path)`` (its occurrences in order, each occurrence's values in order: a (T, 22, 3)
@@ -415,7 +410,7 @@ class FeatureExtractor:
                 or self.environment.settings.layers != ENV_LAYERS or self.environment.size != env.size):
             raise UsageError(f"the environment sensor's {self.environment.size} values do not lay out as the "
                              f"layout's E ({env.size})")
-        self._blocks = {name: _sub_layout(pose, name) for name in ("J", "T", "G", "C")}
+        self._blocks = {name: pose.sub_layout(name) for name in ("J", "T", "G", "C")}
 
     # ---- inputs ----
     def _motion(self, motion: Motion) -> tuple[Motion, bool]:

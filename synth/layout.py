@@ -136,6 +136,7 @@ class Layout:
     # every frame, and a layout never changes
     _walks: dict = field(default_factory=dict, init=False, repr=False, compare=False)
     _indices: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+    _parts: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         blocks = tuple(self.blocks)
@@ -188,6 +189,14 @@ class Layout:
                 repeated = ".".join(names[:i + 1])
             layout = block.parts
         return offset, block, repeated
+
+    def sub_layout(self, name: str) -> Layout:
+        """The top-level block ``name`` as a layout of its own (its paths keep the name), one object
+        per name: the run time lays a block out every frame, and its lookups are memoised per layout."""
+        found = self._parts.get(name)
+        if found is None:
+            found = self._parts[name] = Layout(f"{self.name}: {name}", (self._walk(name)[1],))
+        return found
 
     def block(self, path: str) -> Block:
         """The block at a dotted path."""

@@ -178,11 +178,6 @@ def _hand_targets(values, what: str) -> np.ndarray:
     return a
 
 
-def _sub_layout(layout: Layout, name: str) -> Layout:
-    """The top-level block ``name`` of ``layout`` as a layout of its own (its paths keep the name)."""
-    return Layout(f"{layout.name}: {name}", (layout.block(name),))
-
-
 def _lay_out_one(layout: Layout, values: dict[str, np.ndarray]) -> np.ndarray:
     """{path: one frame's values} -> (layout.total,) float32 (synth.features.lay_out on one frame)."""
     return lay_out(layout, {path: np.asarray(v)[None] for path, v in values.items()}, 1)[0]
@@ -518,7 +513,7 @@ def pose_blocks(layouts: CouchLayouts, pose: PoseState) -> dict[str, np.ndarray]
               "G.direction": _directions_into_root(pose.goal_direction, rot),
               "G.actions": pose.goal_actions},
     }
-    return {name: _lay_out_one(_sub_layout(layout, name), v) for name, v in values.items()}
+    return {name: _lay_out_one(layout.sub_layout(name), v) for name, v in values.items()}
 
 
 def _hand_keys(pose: PoseState, control: ControlState) -> np.ndarray:
@@ -538,7 +533,7 @@ def _hand_keys(pose: PoseState, control: ControlState) -> np.ndarray:
 def control_block(layouts: CouchLayouts, pose: PoseState, control: ControlState) -> np.ndarray:
     """(size,) float32: C of the state's frame, the hand points relative to their current targets
     over the 13 keys, then the hands' local phases over the 13 keys."""
-    layout = _sub_layout(_layouts(layouts).posenet_input, "C")
+    layout = _layouts(layouts).posenet_input.sub_layout("C")
     relative = _hand_keys(pose, control)
     phases = np.concatenate([control.past_local_phases[list(PAST_KEY_ROWS)], control.local_phases])  # (13, 2, W)
     values = {f"C.hand_points.{name}": relative[h] for h, name in enumerate(HAND_NAMES)}
