@@ -150,6 +150,13 @@ class Motion:
             return replace(self, time=new_t, mocap_framerate=float(fps))
         return self.at_times(new_t, fps=float(fps))
 
+    def frames(self, index) -> "Motion":
+        """Some of its frames as they are: ``index`` a slice or increasing frame indices; every
+        per-frame array taken at them, everything else kept."""
+        return replace(self, poses=self.poses[index], trans=self.trans[index], joints=self.joints[index],
+                       time=self.time[index], foot_contacts=self.foot_contacts[index], valid=self.valid[index],
+                       provenance=self.provenance[index])
+
     def at_times(self, times: np.ndarray, *, positions: str = "linear", fps: float | None = None) -> "Motion":
         """The motion at ``times`` (s, on its own clock; outside its span the end frames hold) by
         body.sampling: rotations by slerp, trans and joints "linear" or "cubic" (a C2 spline, for
@@ -251,6 +258,15 @@ def _legacy_contact_source(foot_contacts) -> str:
         return ""
     return "given"
 
+
+
+def with_provenance_name(names, name: str) -> tuple[tuple[str, ...], int]:
+    """(provenance names with ``name`` added at the end unless already there, its code): for frames of
+    a new kind (synthesized, interpolated) joining a Motion."""
+    names = tuple(names)
+    if name not in names:
+        names = (*names, name)
+    return names, names.index(name)
 
 
 def save_motion(motion: Motion, path: str | Path) -> None:

@@ -22,12 +22,11 @@ from __future__ import annotations
 
 import json
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from body.motion import Motion, smpl_to_smplh
+from body.motion import Motion, smpl_to_smplh, with_provenance_name
 from core.errors import UsageError
 from core.files import atomic_output
 from synth.labels import LABELS
@@ -56,11 +55,8 @@ def extend_motion(recorded: Motion, synthesized: Motion) -> tuple[Motion, np.nda
     if abs(rate - synthesized.mocap_framerate) <= RATE_TOLERANCE * rate:
         tail = synthesized
     else:
-        last = replace(recorded, poses=recorded.smpl_poses[-1:], trans=recorded.trans[-1:],
-                       joints=recorded.joints[-1:], time=recorded.time[-1:], foot_contacts=recorded.foot_contacts[-1:],
-                       valid=recorded.valid[-1:], provenance=np.zeros(1, np.int8), provenance_names=(SYNTHESIZED,),
-                       betas=synthesized.betas, gender=synthesized.gender, contact_source=synthesized.contact_source)
-        bridge = Motion(np.concatenate([last.poses, synthesized.poses]), np.concatenate([last.trans, synthesized.trans]),
+        last = recorded.frames(slice(-1, None))
+        bridge = Motion(np.concatenate([last.smpl_poses, synthesized.poses]), np.concatenate([last.trans, synthesized.trans]),
                         np.concatenate([last.joints, synthesized.joints]), np.concatenate([last.time, synthesized.time]),
                         betas=synthesized.betas, gender=synthesized.gender,
                         foot_contacts=np.concatenate([last.foot_contacts, synthesized.foot_contacts]),
@@ -70,10 +66,7 @@ def extend_motion(recorded: Motion, synthesized: Motion) -> tuple[Motion, np.nda
             raise UsageError(f"the synthesized span is shorter than one frame of the recording ({rate:g} fps)")
         tail = bridge.at_times(times, fps=rate)
     poses = tail.smpl_poses if recorded.layout == "smpl" else smpl_to_smplh(tail.smpl_poses)
-    names = tuple(recorded.provenance_names)
-    if SYNTHESIZED not in names:
-        names = (*names, SYNTHESIZED)
-    code = names.index(SYNTHESIZED)
+    names, code = with_provenance_name(recorded.provenance_names, SYNTHESIZED)
     n = tail.frame_count
     extended = Motion(
         np.concatenate([recorded.poses, poses]), np.concatenate([recorded.trans, tail.trans]),

@@ -98,7 +98,7 @@ from pathlib import Path
 
 import numpy as np
 
-from body.motion import BODY_JOINTS, Motion
+from body.motion import BODY_JOINTS, Motion, with_provenance_name
 from body.retarget import skeleton_from_motion
 from body.sampling import slerp
 from body.skeleton import Skeleton, forward_kinematics
@@ -225,15 +225,6 @@ def interpolates(motion: Motion, gap: Gap) -> bool:
 
 
 # ---- frames of a recording ---------------------------------------------------------------------------
-def pick(motion: Motion, frames: np.ndarray) -> Motion:
-    """The frames ``frames`` (increasing indices) of a Motion, as they are."""
-    k = np.asarray(frames, dtype=np.int64)
-    return Motion(motion.poses[k], motion.trans[k], motion.joints[k], motion.time[k], betas=motion.betas,
-                  gender=motion.gender, mocap_framerate=motion.mocap_framerate, foot_contacts=motion.foot_contacts[k],
-                  valid=motion.valid[k], source=motion.source, provenance=motion.provenance[k],
-                  provenance_names=motion.provenance_names, contact_source=motion.contact_source)
-
-
 def valid_before(motion: Motion, frame: int, seconds: float) -> np.ndarray:
     """The valid frames that run without a break up to ``frame`` (included), at most ``seconds`` back."""
     t, valid = motion.time, motion.valid
@@ -258,10 +249,11 @@ def held(motion: Motion) -> Motion:
     t = motion.time
     if t[-1] - t[0] >= 1.0 / SERIES_FPS - TIME_EPS_S:
         return motion
-    both = pick(motion, np.array([motion.frame_count - 1, motion.frame_count - 1]))
-    return Motion(both.poses, both.trans, both.joints, np.array([t[-1], t[-1] + 1.0 / SERIES_FPS]), betas=both.betas,
-                  gender=both.gender, mocap_framerate=float(SERIES_FPS), foot_contacts=both.foot_contacts,
-                  valid=both.valid, source=both.source, contact_source=both.contact_source)
+    k = [motion.frame_count - 1] * 2  # the arrays taken directly: a Motion of two equal times is refused
+    return Motion(motion.poses[k], motion.trans[k], motion.joints[k], np.array([t[-1], t[-1] + 1.0 / SERIES_FPS]),
+                  betas=motion.betas, gender=motion.gender, mocap_framerate=float(SERIES_FPS),
+                  foot_contacts=motion.foot_contacts[k], valid=motion.valid[k], source=motion.source,
+                  contact_source=motion.contact_source)
 
 
 def velocity_reference(motion: Motion, seam: int, frames: np.ndarray, backward: bool) -> int | None:
@@ -482,7 +474,7 @@ def gap_context(motion: Motion, gap: Gap) -> GapContext:
     return GapContext(gap, times, (times - t[gap.before]) / gap.span_s(motion), start, after,
                       velocity_reference(motion, gap.before, start, backward=True),
                       velocity_reference(motion, gap.after, after, backward=False),
-                      skeleton_from_motion(pick(motion, np.concatenate([start, after]))))
+                      skeleton_from_motion(motion.frames(np.concatenate([start, after]))))
 
 
 @dataclass(frozen=True)
@@ -502,7 +494,7 @@ def interpolated_frames(motion: Motion, context: GapContext) -> FilledFrames:
     """The gap's frames between its neighbours by Motion.at_times (slerp, linear translation), the
     joints by forward kinematics."""
     gap = context.gap
-    ends = pick(motion, np.array([gap.before, gap.after])).at_times(context.times)
+    ends = motion.frames(np.array([gap.before, gap.after])).at_times(context.times)
     fk = forward_kinematics(context.skeleton, ends.smpl_poses, ends.trans)
     return FilledFrames(ends.poses, ends.trans, fk.positions, fk.rotations, ends.foot_contacts, {})
 
@@ -536,9 +528,9 @@ def synthesized_frames(networks, motion: Motion, context: GapContext, chair: Cha
         raise InputError(f"{gap.describe(motion)} has {start_frames.size} recorded frame(s) without a break before "
                          f"it, and the rollout starts from at least 1/{SERIES_FPS} s of recorded motion")
     scene = rollout_scene(motion, context, chair)
-    arrival = arrival_goal(FeatureExtractor(scene), held(pick(motion, context.after_frames)), hands=chair is not None)
+    arrival = arrival_goal(FeatureExtractor(scene), held(motion.frames(context.after_frames)), hands=chair is not None)
     frames = int(np.ceil(span * SERIES_FPS - TIME_EPS_S))
-    request = SynthesisRequest(scene, arrival.contacts, start=pick(motion, start_frames),
+    request = SynthesisRequest(scene, arrival.contacts, start=motion.frames(start_frames),
                                seconds=frames / SERIES_FPS, skeleton=skeleton, goal=arrival.goal)
     result = synthesize(networks, request, post_process=post_process)
     rolled = result.motion
@@ -640,15 +632,13 @@ def fill_gap(networks, motion: Motion, gap: Gap, chair: ChairMesh | None, *, pos
 def splice(motion: Motion, gap: Gap, fill: GapFill) -> Motion:
     """``motion`` with the gap's frames replaced by ``fill`` (valid, provenance its method, the name
     added to the recording's); every other frame's values as they were."""
-    names = tuple(motion.provenance_names)
-    if fill.method not in names:
-        names = (*names, fill.method)
+    names, code = with_provenance_name(motion.provenance_names, fill.method)
     k = gap.frames
     poses, trans, joints = motion.poses.copy(), motion.trans.copy(), motion.joints.copy()
     feet, valid, provenance = motion.foot_contacts.copy(), motion.valid.copy(), motion.provenance.copy()
     poses[k], trans[k], joints[k], feet[k] = fill.poses, fill.trans, fill.joints, fill.foot_contacts
     valid[k] = True
-    provenance[k] = names.index(fill.method)
+    provenance[k] = code
     return Motion(poses, trans, joints, motion.time, betas=motion.betas, gender=motion.gender,
                   mocap_framerate=motion.mocap_framerate, foot_contacts=feet, valid=valid, source=motion.source,
                   provenance=provenance, provenance_names=names, contact_source=motion.contact_source)

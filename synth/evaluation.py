@@ -94,7 +94,6 @@ from synth.synthesis import (
     ContactGoal,
     SynthesisRequest,
     SynthesisResult,
-    frames_of,
     goal_reached,
     scene_targets,
     synthesize,
@@ -323,10 +322,10 @@ def evaluation_sequence(sequence: DatasetSequence) -> EvaluationSequence:
     targets = first_contact_targets(sequence.hand_contacts, sequence.hand_targets)
     goal = ContactGoal(*(p if np.all(np.isfinite(p)) else FREE for p in targets))
     chair = ChairMesh(sequence.chair_vertices, sequence.chair_triangles, name=f"{sequence.name} chair")
-    start = frames_of(sequence.motion, slice(0, START_FRAMES))
+    start = sequence.motion.frames(slice(0, START_FRAMES))
     after = slice(START_FRAMES, None)  # the recording from the first frame a rollout synthesizes
     return EvaluationSequence(sequence.name, chair, start, goal, sequence.interaction,
-                              frames_of(sequence.motion, after), sequence.hand_contacts[after])
+                              sequence.motion.frames(after), sequence.hand_contacts[after])
 
 
 # ---- scoring -------------------------------------------------------------------------------------------
@@ -398,7 +397,7 @@ def score_recording(sequence: EvaluationSequence, skeleton: Skeleton, frames: in
     if sequence.recording is None:
         raise UsageError(f"sequence {sequence.name} carries no recording to score")
     chair = sequence.chair
-    motion = sequence.recording if frames is None else frames_of(sequence.recording, slice(0, frames))
+    motion = sequence.recording if frames is None else sequence.recording.frames(slice(0, frames))
     labels = interaction_labels(motion, chair).labels.astype(np.float64)
     labels[:, list(WRIST_LABELS)] = sequence.hand_contacts[:motion.frame_count]
     goal = np.array([p if not isinstance(p, str) else np.full(3, np.nan) for p in sequence.goal.hands], dtype=np.float64)

@@ -778,15 +778,8 @@ def recording_window(motion: Motion, seconds: float = START_WINDOW_S) -> Motion:
         raise InputError(f"the start motion spans {t[-1] - t[0]:.3f} s: a start needs at least two frames at "
                          f"{SERIES_FPS} fps")
     if at_rate:
-        return frames_of(motion, slice(motion.frame_count - count, motion.frame_count))
+        return motion.frames(slice(motion.frame_count - count, motion.frame_count))
     return motion.at_times(t[-1] - np.arange(count)[::-1] / SERIES_FPS, fps=float(SERIES_FPS))
-
-
-def frames_of(motion: Motion, keep: slice) -> Motion:
-    """The frames ``keep`` of a Motion, as they are."""
-    return replace(motion, poses=motion.poses[keep], trans=motion.trans[keep], joints=motion.joints[keep],
-                   time=motion.time[keep], foot_contacts=motion.foot_contacts[keep], valid=motion.valid[keep],
-                   provenance=motion.provenance[keep])
 
 
 def check_start_outside(chair: ChairMesh, joints: np.ndarray) -> None:
@@ -953,7 +946,7 @@ def synthesize(networks, request: SynthesisRequest, *, settings: FeatureSettings
     else:
         # the bone lengths from the recording's last seconds as recorded (a long take would cost FK of every frame)
         recent = int(np.searchsorted(request.start.time, request.start.time[-1] - START_WINDOW_S))
-        skeleton = request.skeleton or skeleton_from_motion(frames_of(request.start, slice(recent, None)))
+        skeleton = request.skeleton or skeleton_from_motion(request.start.frames(slice(recent, None)))
         start_motion, start_kind, start_time = request.start, "recorded", float(request.start.time[-1])
     goal = sitting_goal(chair) if request.goal is None else request.goal.keys()
     state, active = start_rollout(extractor, start_motion, series.goal_targets(), goal=goal)

@@ -422,3 +422,15 @@ def test_gaps_are_the_frames_between_the_times_given_with_their_recorded_neighbo
     assert (gap.first, gap.stop, gap.before, gap.after) == (30, 46, 29, 46)
     assert gap.span_s(take) == pytest.approx(17 / 30)
     assert gap == Gap(30, 46)
+
+
+def test_a_single_recorded_frame_is_held_for_one_30_fps_frame():
+    from jobs.fill import held
+
+    motion = sitting_motion(2.0, fps=60, seed=3)
+    last = motion.frames(slice(-1, None))
+    h = held(last)
+    np.testing.assert_allclose(h.time, [last.time[0], last.time[0] + 1 / 30])
+    for name in ("poses", "trans", "joints", "foot_contacts", "valid"):
+        np.testing.assert_array_equal(getattr(h, name), np.repeat(getattr(last, name), 2, axis=0), err_msg=name)
+    assert held(motion) is motion  # a motion that spans a frame already is kept

@@ -6,7 +6,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from body import motion as motion_module
-from body.motion import Motion, load_motion, save_motion, smpl_to_smplh, smplh_to_smpl
+from body.motion import Motion, load_motion, save_motion, smpl_to_smplh, smplh_to_smpl, with_provenance_name
 from body.skeleton import forward_kinematics, skeleton_from_height
 from core.errors import InputError, UsageError
 
@@ -179,3 +179,22 @@ def test_a_file_from_before_contact_source_treats_never_changing_flags_as_unknow
     assert load_motion(varying).contact_source == "given"
     constant = _write(tmp_path / "constant.npz", contact_source=None, foot_contacts=np.ones((m.frame_count, 4), bool))
     assert load_motion(constant).contact_source == ""
+
+
+def test_frames_takes_every_per_frame_array_at_the_indices_and_keeps_the_rest():
+    m = _motion(t=10)
+    m = Motion(m.poses, m.trans, m.joints, m.time, betas=m.betas + 1.0, foot_contacts=np.arange(40).reshape(10, 4) % 3 == 0,
+               valid=np.arange(10) % 4 != 1, provenance=(np.arange(10) % 2).astype(np.int8),
+               provenance_names=("measured", "interpolated"), source="take")
+    for index, frames in ((slice(-3, None), [7, 8, 9]), (np.array([2, 4, 5]), [2, 4, 5])):
+        part = m.frames(index)
+        for name in ("poses", "trans", "joints", "time", "foot_contacts", "valid", "provenance"):
+            np.testing.assert_array_equal(getattr(part, name), getattr(m, name)[frames], err_msg=name)
+        np.testing.assert_array_equal(part.betas, m.betas)
+        assert (part.provenance_names, part.source, part.mocap_framerate) == (m.provenance_names, "take", m.mocap_framerate)
+
+
+def test_a_provenance_name_is_added_once_and_its_code_is_its_place():
+    assert with_provenance_name(("measured",), "synthesized") == (("measured", "synthesized"), 1)
+    assert with_provenance_name(("measured", "synthesized"), "synthesized") == (("measured", "synthesized"), 1)
+    assert with_provenance_name(["synthesized", "measured"], "synthesized") == (("synthesized", "measured"), 0)
