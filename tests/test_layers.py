@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("core", "body", "devices", "ingest", "fusion", "synth", "sim", "jobs")
+PACKAGES = ("core", "body", "devices", "ingest", "fusion", "synth", "sim", "preview", "jobs")
 
 
 def _lint_imports(root: Path) -> subprocess.CompletedProcess:
