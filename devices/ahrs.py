@@ -23,6 +23,9 @@ MAX_PERIOD_S = 0.5
 RATE_WINDOW = 16
 RATE_TOLERANCE = 0.1
 
+# the Sample extras key a codec sets on samples oriented by a filter that is still converging
+INITIALISING_EXTRA = "ahrs_initialising"
+
 
 @dataclass(frozen=True)
 class AhrsSettings:

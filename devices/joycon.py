@@ -63,7 +63,8 @@ accelerometer "decreased accuracy". The default follows those two (origin only i
 with subcommand 0x41) scale the calibrated coefficients by range / default range.
 
 Orientation: the Joy-Con gives raw inertial data only; each IMU sample goes through the shared AHRS
-(devices.ahrs.OrientationFilter, no magnetometer: heading is relative to the start).
+(devices.ahrs.OrientationFilter, no magnetometer: heading is relative to the start). Samples
+decoded while the filter is still initialising carry ``extras["ahrs_initialising"] = True``.
 
 Start-up: on_connect() starts the enable sequence (device info, SPI reads of both calibrations,
 enable IMU, IMU sensitivity, input report mode 0x30) one subcommand at a time: each matching 0x21
@@ -84,7 +85,7 @@ from core.conventions import DEG, NS_PER_S, STANDARD_GRAVITY
 from core.errors import UsageError
 from core.rotations import quat_valid
 from core.samples import DeviceMessage, Sample
-from devices.ahrs import AhrsSettings, OrientationFilter
+from devices.ahrs import INITIALISING_EXTRA, AhrsSettings, OrientationFilter
 from devices.base import Decoded, DecoderBase, ReplyTimeout, SequenceTracker
 
 KIND = "joycon"
@@ -518,6 +519,7 @@ class Decoder(DecoderBase):
         message = f"{data[0]:#04x}"
         base = timer * self._samples_per_tick
         out: list[Decoded] = []
+        initialising_extras: Mapping[str, Any] | None = None  # built once per report, only while needed
         for k in range(IMU_FRAMES):
             counter = base + k
             t_ns = counter * IMU_SAMPLE_PERIOD_NS
@@ -526,8 +528,13 @@ class Decoder(DecoderBase):
                 self.errors.count("non_unit_quaternion", "AHRS output")
                 continue
             q = q / np.linalg.norm(q)
+            sample_extras = extras
+            if self.ahrs.initialising:  # the orientation is still converging: the preview shows it
+                if initialising_extras is None:
+                    initialising_extras = MappingProxyType({**extras, INITIALISING_EXTRA: True})
+                sample_extras = initialising_extras
             out.append(Sample(KIND, self.device_id, counter, t_ns, ("imu",), message, quaternion=q,
-                              acceleration=accel[k], rate_of_turn=gyro[k], extras=extras))
+                              acceleration=accel[k], rate_of_turn=gyro[k], extras=sample_extras))
         return out
 
     def _timer_plausible(self, raw: int) -> bool:

@@ -40,7 +40,7 @@ from core.conventions import DEG, FRAME_TO_WORLD, NS_PER_S, STANDARD_GRAVITY
 from core.errors import UsageError
 from core.rotations import matrix_to_quat, quat_from_zyx_euler, quat_multiply, quat_to_euler, quat_valid
 from core.samples import DeviceMessage, Sample
-from devices.ahrs import OrientationFilter
+from devices.ahrs import INITIALISING_EXTRA, OrientationFilter
 from devices.base import COUNTER_RESTART_RUN, Decoded, DecoderBase, FixedFrameScanner, SequenceTracker
 
 KIND = "witmotion"
@@ -321,7 +321,8 @@ class Decoder(DecoderBase):
     Options: rate_hz, the board's output rate, used for device time when no 0x50 time packet is
     enabled (the factory rate is 10 Hz); gyro_word, what the fourth word of 0x52 means on this model
     ("voltage", "temperature" or "none"); ahrs, whether to estimate orientation with
-    devices.ahrs.OrientationFilter when the board sends neither quaternion nor angles.
+    devices.ahrs.OrientationFilter when the board sends neither quaternion nor angles (samples
+    oriented by the filter while it is still initialising carry ``extras[INITIALISING_EXTRA] = True``).
     The board has no sample counter: ``counter`` counts cycles, advanced by the 0x50 clock where
     present, so cycles lost on the wire show as gaps.
 
@@ -512,6 +513,8 @@ class Decoder(DecoderBase):
             if not quat_valid(quat):
                 self.errors.count("non_unit_quaternion", "from the AHRS filter")
                 quat = None
+            elif self._filter.initialising:  # the orientation is still converging: the preview shows it
+                extras[INITIALISING_EXTRA] = True
         if quat is not None:
             quat = quat / math.sqrt(float(quat @ quat))
         self._extras(cycle, extras)

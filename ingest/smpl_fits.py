@@ -81,7 +81,7 @@ def load_fit_folder(path: str | Path, *, fit: str | None = None) -> KinectFits:
     for t, folder in frames:
         times.append(t)
         file = next((folder / PERSON_DIR / fit / n for n in FIT_FILES if (folder / PERSON_DIR / fit / n).is_file()), None)
-        records.append(None if file is None else _read_fit(file))
+        records.append(None if file is None else read_fit_file(file))
     present = [r for r in records if r is not None]
     if not present:
         raise InputError(f"{path}: no frame has {PERSON_DIR}/{fit}/{' or '.join(FIT_FILES)}")
@@ -89,7 +89,7 @@ def load_fit_folder(path: str | Path, *, fit: str | None = None) -> KinectFits:
     return _assemble(np.array(times), records, _gender(path), str(path))
 
 
-def _read_fit(file: Path) -> tuple[str, np.ndarray, np.ndarray, np.ndarray]:
+def read_fit_file(file: Path) -> tuple[str, np.ndarray, np.ndarray, np.ndarray]:
     fit = restricted_load(file)
     if not isinstance(fit, dict):
         raise InputError(f"{file}: the pickle holds a {type(fit).__name__}, not a dict of pose, betas, trans")

@@ -368,3 +368,13 @@ def test_unanswered_subcommand_is_resent_on_ticks_then_fails():
     for k in range(2, joycon.REPLY_ATTEMPTS + 1):
         d.tick(k * (joycon.REPLY_TIMEOUT_S + 0.01))
     assert d.state == joycon.STATE_FAILED and d.errors["reply_timeout"] == 1
+
+
+def test_samples_carry_ahrs_initialising_until_the_filter_converges_then_never_again(motion):
+    _, samples = decode_stream(joycon.encode_motion(motion, segment="RightUpperArm"))
+    marked = [bool(x.extras.get("ahrs_initialising")) for x in samples]
+    assert marked[0] and not marked[-1]
+    first_clear = marked.index(False)
+    assert not any(marked[first_clear:])  # one start-up phase: it ends once
+    assert 0.5 < samples[first_clear].device_time_ns / 1e9 < 4.0  # imufusion's ramp is about 3 s
+    assert "ahrs_initialising" not in samples[first_clear].extras  # absent, not False, once converged

@@ -376,3 +376,13 @@ def test_a_short_cycle_is_a_loss_but_the_same_short_cycle_twice_is_a_new_configu
     assert len(decoder.feed(full(0) + full(1) + short(2) + short(3))) == 3  # the second short cycle is still open
     # the third short cycle closes the second, which is learnt, and then closes at its own last packet
     assert len(decoder.feed(short(4))) == 2 and decoder.finish() == []
+
+
+def test_only_samples_oriented_by_a_still_initialising_ahrs_carry_the_flag():
+    m = generate_motion(8.0, 100.0)
+    raw, _ = decode(b"".join(u for _, u in wit.encode_motion(m, types=(0x51, 0x52, 0x54))), rate_hz=100.0)
+    marked = [bool(i.extras.get("ahrs_initialising")) for i in raw]
+    assert marked[0] and not marked[-1]
+    assert not any(marked[marked.index(False):])
+    angles, _ = decode(b"".join(u for _, u in wit.encode_motion(m, types=(0x50, 0x51, 0x52, 0x53))))
+    assert not any("ahrs_initialising" in i.extras for i in angles)  # the board's own orientation
