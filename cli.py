@@ -26,7 +26,8 @@ EXAMPLES = {
     "record": "python cli.py record xsens-mvn@udp://0.0.0.0:9763 xbus@serial:///dev/ttyUSB0?baud=921600 "
               "--out session.mcap --subject P01 --chair armchair-3 --meta room=lab2\n"
               "  python cli.py record joycon@hid://057e:2007 --out joycon.mcap --duration 60",
-    "inspect": "python cli.py inspect session.mcap\n  python cli.py inspect session.mcap --check",
+    "inspect": "python cli.py inspect session.mcap\n  python cli.py inspect session.mcap --check\n"
+               "  python cli.py inspect session.mcap --report session-report.html",
     "calibrate": "python cli.py calibrate session.mcap --pose npose --at 2.0\n"
                  "  python cli.py calibrate session.mcap --pose tpose --at 12.5 --window 1.5",
     "convert": "python cli.py convert take.mvnx take.npz --skeleton mvnx\n"
@@ -120,6 +121,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = job("inspect", "Summarise a session as JSON: devices, samples, rates, duration, gaps, drops, clock offsets, metadata.")
     p.add_argument("session", type=Path, metavar="SESSION.mcap")
     p.add_argument("--check", action="store_true", help="verify every record; exit 1 when the file is corrupt")
+    p.add_argument("--report", type=Path, metavar="OUT.html",
+                   help="also write a quality report: one self-contained HTML page (plots inlined) of rates, gaps, "
+                        "clocks, body data and findings; its numbers go into the JSON under \"report\"")
 
     p = job("calibrate", "Calibrate the loose trackers of a session from a still N-pose or T-pose and store it in the session.")
     p.add_argument("session", type=Path, metavar="SESSION.mcap")
