@@ -7,10 +7,14 @@ STAMP   := $(VENV)/.installed
 .PHONY: demo test bench fuzz streams system clean
 
 # open3d links libusb-1.0 at import time; hidapi's wheel bundles its own hidraw backend.
+# chromium (headless) opens the preview's web viewer in the tests, as a person's browser would.
 system:
 	@if ! ldconfig -p | grep -q 'libusb-1.0.so.0'; then \
 		if [ "$$(id -u)" = 0 ]; then apt-get update -qq && apt-get install -y -qq libusb-1.0-0; \
 		else sudo apt-get update -qq && sudo apt-get install -y -qq libusb-1.0-0; fi; fi
+	@if ! command -v chromium >/dev/null; then \
+		if [ "$$(id -u)" = 0 ]; then apt-get update -qq && apt-get install -y -qq chromium; \
+		else sudo apt-get update -qq && sudo apt-get install -y -qq chromium; fi; fi
 
 $(STAMP): pyproject.toml | system
 	$(PY) -m venv $(VENV)
