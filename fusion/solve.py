@@ -28,10 +28,14 @@ body.skeleton's FK kernel. Long sequences are cut into overlapping windows (memo
 linear in length), solved by worker processes side by side and cross-faded where they meet.
 
 Online: FixedLagSmoother runs the same objective over a sliding window, the oldest frames held at the
-values already emitted, and emits each frame ``lag`` frames after it arrived.
+values already emitted, and emits each frame ``lag`` frames after it arrived; FixedLagSmoother.stream()
+takes one OnlineFrame at a time (a live pipeline) in memory bounded by the window, run() streams a
+recorded Problem through it. Its short windows take their step through _LagWindow, the same step in
+fewer numpy calls (section comment there).
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -47,7 +51,7 @@ from body.so3 import so3_exp, so3_log
 from body.so3 import tmatmul as _tmatmul
 from body.so3 import tmatvec as _tmatvec
 from core.conventions import FOOT_CONTACTS, SMPL_PARENTS
-from core.errors import UsageError
+from core.errors import InputError, UsageError
 
 PARENTS = SMPL_PARENTS
 FOOT_JOINTS = tuple(CONTACT_JOINTS)  # heel = ankle, toe = foot joint, in FOOT_CONTACTS order
@@ -473,6 +477,326 @@ class _Window:
         return iterations, before
 
 
+# ---- the online smoother's window, lean -----------------------------------------------------------------
+# FixedLagSmoother's windows are a dozen frames: there a step costs numpy calls (a few microseconds each,
+# whatever their size) more than arithmetic, and _Window makes many hundreds of them. _LagWindow takes the
+# same Gauss-Newton step (same objective, same linearisation, same block-Jacobi PCG and iterations;
+# tests/test_solve.py compares the two to rounding) in about half the time (benchmarks/fusion.py, online):
+# - arrays are component-first (component, frame, joint): the 3x3 kernels run over frames and joints as one
+#   batch axis, and a run of frames of the stream's buffers is a view;
+# - only the two newest held frames enter: the older ones' terms are constant (their increments are held
+#   at zero, the acceleration term reaches two frames back and the rotation smoothness one);
+# - the rotation and translation unknowns are one (3, n, 25) array (column 24: the translation), so each
+#   CG update is one call, and the block-Jacobi preconditioner is one (3, 3, n, 25) batch of blocks,
+#   zero on held frames;
+# - the sums over the tree are matrix products that carry the own-joint terms and the translation along,
+#   the cross products with the lever arms one batched product with their cross matrices;
+# - the smoothness terms' coupling along time is a product with their (n x n) Hessians;
+# - forward kinematics runs level by level of the tree (SMPL numbers its joints level by level: eight
+#   levels, not 23 joints), all positions one product of the global rotations with the offsets;
+# - everything is float64: at this size float32 saves nothing and its conversions cost calls (the online
+#   results differ from _Window's float32 CG by its rounding: ~1e-6 on short takes).
+HELD_FRAMES_THAT_MATTER = 2  # the acceleration term reaches two frames back; the rotation smoothness, one
+
+
+def _tree_levels(parents: tuple[int, ...]) -> tuple[tuple[slice | np.ndarray, slice | np.ndarray], ...]:
+    """(joints, their parents) per depth of the tree, below the root: slices where the numbers run on."""
+    depth = [0] * len(parents)
+    for j in range(1, len(parents)):
+        depth[j] = depth[parents[j]] + 1
+
+    def index(values: list[int]) -> slice | np.ndarray:
+        contiguous = values == list(range(values[0], values[0] + len(values)))
+        return slice(values[0], values[0] + len(values)) if contiguous else np.array(values)
+
+    return tuple((index([j for j in range(len(parents)) if depth[j] == d]),
+                  index([parents[j] for j in range(len(parents)) if depth[j] == d]))
+                 for d in range(1, max(depth) + 1))
+
+
+_LEVELS = _tree_levels(PARENTS)
+# The lever arms' cross products act on 49 columns: 24 joints' sums from the tree, 24 joints' own, and one
+# passed through unchanged (its "cross matrix" the identity): the translation in jv, the total force in jtv.
+# jv: e = x @ _JV_SPREAD is [sum of the increments above j | j's own | u]; dp = (e x rel) @ _JV_GATHER
+_JV_SPREAD = np.zeros((JOINT_COUNT + 1, 2 * JOINT_COUNT + 1))
+_JV_SPREAD[:JOINT_COUNT, :JOINT_COUNT] = _ANCESTOR_MATRIX.T
+_JV_SPREAD[:JOINT_COUNT, JOINT_COUNT:2 * JOINT_COUNT] = np.eye(JOINT_COUNT)
+_JV_SPREAD[JOINT_COUNT, 2 * JOINT_COUNT] = 1.0
+_JV_GATHER = np.vstack((np.eye(JOINT_COUNT), -_ANCESTOR_MATRIX.T, np.ones((1, JOINT_COUNT))))
+# jtv: e = y @ _JT_SPREAD is [force below k | k's own | total]; (moments | total force) = (e x rel) @ _JT_GATHER
+_JT_SPREAD = np.hstack((_DESCENDANT_MATRIX.T, np.eye(JOINT_COUNT), np.ones((JOINT_COUNT, 1))))
+_JT_GATHER = np.zeros((2 * JOINT_COUNT + 1, JOINT_COUNT + 1))
+_JT_GATHER[:JOINT_COUNT, :JOINT_COUNT] = np.eye(JOINT_COUNT)
+_JT_GATHER[JOINT_COUNT:2 * JOINT_COUNT, :JOINT_COUNT] = -_DESCENDANT_MATRIX.T
+_JT_GATHER[2 * JOINT_COUNT, JOINT_COUNT] = 1.0
+# the preconditioner's lever sums over (joint j, ancestor k) pairs, as products: r_jk = rel @ _PAIR_DIFF,
+# w_j = w @ _PAIR_FROM_J, and the sum onto k @ _PAIR_ONTO_K (products beat fancy indexing on these sizes)
+_PAIR_COUNT = len(_PAIR_K)
+_PAIR_DIFF = np.zeros((JOINT_COUNT, _PAIR_COUNT))
+_PAIR_DIFF[_PAIR_J, np.arange(_PAIR_COUNT)] += 1.0
+_PAIR_DIFF[_PAIR_K, np.arange(_PAIR_COUNT)] -= 1.0
+_PAIR_FROM_J = np.zeros((JOINT_COUNT, _PAIR_COUNT))
+_PAIR_FROM_J[_PAIR_J, np.arange(_PAIR_COUNT)] = 1.0
+_PAIR_ONTO_K = np.zeros((_PAIR_COUNT, JOINT_COUNT))
+_PAIR_ONTO_K[np.arange(_PAIR_COUNT), _PAIR_K] = 1.0
+_FOOT_ONTO_JOINTS = np.zeros((len(FOOT_JOINTS), JOINT_COUNT))  # (4, 24): each contact's weight onto its joint
+_FOOT_ONTO_JOINTS[np.arange(len(FOOT_JOINTS)), FOOT_JOINTS] = 1.0
+_LEVI_CIVITA = np.zeros((3, 3, 3))  # (a x r)_i = eps_ijk a_j r_k: X_ij = eps_ijk r_k
+for _i, _j, _k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+    _LEVI_CIVITA[_i, _j, _k], _LEVI_CIVITA[_i, _k, _j] = 1.0, -1.0
+_LEVI_CIVITA = _LEVI_CIVITA.reshape(9, 3)
+_NEXT, _AFTER = np.array([1, 2, 0]), np.array([2, 0, 1])
+# beyond this trace a rotation is within 1e-3 rad of a half turn: so3_log's symmetric-part branch takes it
+_NEAR_HALF_TURN_TRACE = 1.0 + 2.0 * np.cos(np.pi - 1e-3)
+
+
+def _offsets_by_ancestor(offsets: np.ndarray) -> np.ndarray:
+    """(72, 24) C with p_j = trans + offset_0 + sum_q G_q C[(k, q), j]_k: the offset of the child of q on
+    the way to j, for every strict ancestor q of j, so that all positions are one product with the global
+    rotations (3 n, (k, q)) instead of a walk down the tree."""
+    c = np.zeros((3, JOINT_COUNT, JOINT_COUNT))
+    for j in range(1, JOINT_COUNT):
+        child = j
+        while PARENTS[child] >= 0:
+            c[:, PARENTS[child], j] = offsets[child]
+            child = PARENTS[child]
+    return c.reshape(3 * JOINT_COUNT, JOINT_COUNT)
+
+
+def _log_small(r: np.ndarray) -> np.ndarray:
+    """so3_log of (3, 3, B) rotations in fewer calls: the angle as atan2(|2 sin t axis|, 2 cos t) from the
+    antisymmetric part and the trace (no small-angle branch: the ratio t / |2 sin t axis| tends to 1/2);
+    within 1e-3 rad of a half turn, so3_log itself."""
+    d = r[_AFTER, _NEXT] - r[_NEXT, _AFTER]  # (r21 - r12, r02 - r20, r10 - r01) = 2 sin(t) axis
+    trace = np.einsum("iib->b", r)
+    if (trace < _NEAR_HALF_TURN_TRACE).any():
+        return so3_log(r)
+    norm = np.sqrt(np.einsum("ib,ib->b", d, d))
+    angle = np.arctan2(norm, trace - 1.0)
+    d *= np.divide(angle, norm, out=np.full_like(norm, 0.5), where=norm > 0)
+    return d
+
+
+_EYE3 = np.eye(3)[:, :, None, None]
+_ADJ = (np.ix_(_NEXT, _NEXT), np.ix_(_AFTER, _AFTER), np.ix_(_NEXT, _AFTER))
+
+
+def _inv3_sym_small(a: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Inverse of symmetric positive-definite (3, 3, ...) blocks into ``out``: the adjugate's entries as 2x2
+    minors taken by index (three gathers: a symmetric block's fourth is the third's transpose), over the
+    determinant."""
+    np.multiply(a[_ADJ[0]], a[_ADJ[1]], out=out)
+    crossed = a[_ADJ[2]]
+    out -= crossed * crossed.swapaxes(0, 1)
+    out /= np.einsum("i...,i...->...", a[0], out[0])
+    return out
+
+
+def _mv(m: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """m (3, 3, F, J) @ v (3, F, J)."""
+    return np.einsum("ikfj,kfj->ifj", m, v)
+
+
+def _tmv(m: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """m (3, 3, F, J)^T @ v (3, F, J)."""
+    return np.einsum("kifj,kfj->ifj", m, v)
+
+
+@dataclass(frozen=True)
+class _LagLinearisation:
+    """The state-dependent quantities of a _LagWindow step (_Window.relinearise), (component, frame, joint).
+
+    glob: (3, 3, n, 24) global rotations;
+    position, rel: (3, n, 24) joint positions, and relative to the pelvis; crossing: (3, 3, n, 49) the
+    matrices of a -> a x rel (_LagWindow._crossing); r_rot (3, n, 24) and
+    r_smooth (3, n - 1, 24) the rotation residuals; relative (3, 3, n - 1, 24): L_t^T L_t+1."""
+
+    glob: np.ndarray
+    position: np.ndarray
+    rel: np.ndarray
+    crossing: np.ndarray
+    r_rot: np.ndarray
+    r_smooth: np.ndarray
+    relative: np.ndarray
+
+
+class _LagWindow:
+    """The Gauss-Newton step of _Window on the online smoother's short windows, in fewer numpy calls
+    (section comment). Arrays (component, frame, joint); step() moves the free frames in place."""
+
+    def __init__(self, offsets: np.ndarray, weights: SmoothingWeights, dt: float, settings: SolverSettings):
+        self.offsets = offsets
+        self.weights = weights
+        self.lam_rot = weights.rotation_smoothness / dt ** 2
+        self.lam_acc = weights.acceleration / dt ** 4
+        self.settings = settings
+        self._coupling: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._offset_sums = _offsets_by_ancestor(offsets)
+        self._pass_through: dict[int, np.ndarray] = {}
+
+    def _time_coupling(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """(lam_acc D2^T D2, lam_rot D1^T D1) over n frames: the smoothness terms' Hessians along time."""
+        if n not in self._coupling:
+            d2 = np.zeros((max(n - 2, 0), n))
+            for i in range(n - 2):
+                d2[i, i:i + 3] = (1.0, -2.0, 1.0)
+            d1 = np.zeros((max(n - 1, 0), n))
+            for i in range(n - 1):
+                d1[i, i:i + 2] = (-1.0, 1.0)
+            self._coupling[n] = (self.lam_acc * (d2.T @ d2), self.lam_rot * (d1.T @ d1))
+        return self._coupling[n]
+
+    def step(self, local: np.ndarray, trans: np.ndarray, obs: np.ndarray, rot_w: np.ndarray, pos: np.ndarray,
+             pos_w: np.ndarray, foot: np.ndarray, foot_w: np.ndarray, held: int, damping: float = 1e-6) -> int:
+        """One step on n frames, the first ``held`` held: local (3, 3, n, 24) and trans (3, n) are updated in
+        place. obs (3, 3, n, 24), rot_w (n, 24), pos (3, n, 24) (0 where none), pos_w (n, 24), foot (3, n, 4),
+        foot_w (n, 4) as _Window's problem_cm. Returns the CG iterations."""
+        n = local.shape[2]
+        acc, rot = self._time_coupling(n)
+        w_rot, w_pos, weighted = self._weights(rot_w, pos, pos_w, foot, foot_w)
+        lin = self._linearise(local, trans, obs)
+        g = self._gradient(lin, w_rot, w_pos, weighted, acc, held)
+        precondition = self._preconditioner(w_pos, w_rot, lin.rel, n, held, damping)
+        diagonal = np.concatenate((w_rot + damping, np.full((n, 1), damping)), 1)  # rotation data + damping
+
+        def hessian_vector(q: np.ndarray) -> np.ndarray:
+            dp = self._jv(q, lin.crossing)
+            y = w_pos * dp
+            y += np.matmul(acc, dp)
+            h = self._jtv(y, lin.crossing)
+            h += diagonal * q
+            h[..., :JOINT_COUNT] += np.matmul(rot, q[..., :JOINT_COUNT])
+            h[:, :held] = 0.0
+            return h
+
+        x, iterations = self._pcg(g, hessian_vector, precondition)
+        free = slice(held, n)
+        increment = _tmv(lin.glob[:, :, free], x[:, free, :JOINT_COUNT])  # back to local increments
+        turned = so3_exp(increment.reshape(3, -1)).reshape(3, 3, n - held, JOINT_COUNT)
+        local[:, :, free] = np.einsum("ikfj,klfj->ilfj", local[:, :, free], turned)
+        trans[:, free] += x[:, free, JOINT_COUNT]
+        return iterations
+
+    def _weights(self, rot_w: np.ndarray, pos: np.ndarray, pos_w: np.ndarray, foot: np.ndarray,
+                 foot_w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(w_rot (n, 24), w_pos (n, 24), weighted target (3, n, 24)) as _Window.__init__: the position data
+        and the Eq. 2 targets act on the same joint positions, one weight and one weighted sum of targets
+        per joint and frame (the buffers hold 0 where there is no target, so no mask is needed)."""
+        weights = self.weights
+        w_rot = weights.rotation_data * rot_w
+        w_foot = weights.foot_contact * foot_w
+        w_pos = weights.position_data * pos_w
+        weighted = w_pos * pos
+        w_pos += w_foot @ _FOOT_ONTO_JOINTS
+        weighted += (w_foot * foot) @ _FOOT_ONTO_JOINTS
+        return w_rot, w_pos, weighted
+
+    def _crossing(self, rel: np.ndarray) -> np.ndarray:
+        """(3, 3, n, 49) matrices X with X a = a x r: r the lever arms rel (3, n, 24) twice over, then the
+        identity (the pass-through column of _JV_SPREAD and _JT_SPREAD)."""
+        n = rel.shape[1]
+        if n not in self._pass_through:
+            identity = np.zeros((3, 3, n, 2 * JOINT_COUNT + 1))
+            identity.reshape(9, n, -1)[::4, :, -1] = 1.0
+            self._pass_through[n] = identity
+        arms = np.concatenate((rel, rel, np.zeros((3, n, 1))), -1)
+        x = (_LEVI_CIVITA @ arms.reshape(3, -1)).reshape(3, 3, n, -1)
+        x += self._pass_through[n]
+        return x
+
+    def _linearise(self, local: np.ndarray, trans: np.ndarray, obs: np.ndarray) -> _LagLinearisation:
+        """Forward kinematics level by level of the tree (matrix-last: numpy's matmul is quickest on a level's
+        few dozen 3x3 products) and the positions in one product with the offsets; the lever arms' cross
+        matrices; the rotation residuals O^T L (data) and L_t^T L_t+1 (smoothness) in one product and log."""
+        n = local.shape[2]
+        by_joint = np.ascontiguousarray(local.transpose(3, 2, 0, 1))  # (24, n, 3, 3): a level is a slice
+        glob = np.empty_like(by_joint)
+        glob[0] = by_joint[0]
+        for joints, parents in _LEVELS:
+            np.matmul(glob[parents], by_joint[joints], out=glob[joints])
+        position = (np.ascontiguousarray(glob.transpose(2, 1, 3, 0)).reshape(3 * n, -1) @ self._offset_sums)
+        position = position.reshape(3, n, JOINT_COUNT)
+        position += (trans + self.offsets[0][:, None])[..., None]
+        rel = position - position[..., :1]
+        pairs = np.einsum("kifj,klfj->ilfj", np.concatenate((obs, local[:, :, :-1]), 2),
+                          np.concatenate((local, local[:, :, 1:]), 2))
+        logs = _log_small(pairs.reshape(3, 3, -1)).reshape(3, 2 * n - 1, JOINT_COUNT)
+        return _LagLinearisation(np.ascontiguousarray(glob.transpose(2, 3, 1, 0)), position, rel, self._crossing(rel),
+                                 logs[:, :n], logs[:, n:], pairs[:, :, n:])
+
+    def _gradient(self, lin: _LagLinearisation, w_rot: np.ndarray, w_pos: np.ndarray, weighted: np.ndarray,
+                  acc: np.ndarray, held: int) -> np.ndarray:
+        """Half the gradient (3, n, 25), zero on held frames: _Window.gradient."""
+        y = w_pos * lin.position
+        y -= weighted  # w_pos (p - target)
+        y += np.matmul(acc, lin.position)  # lam_acc D2^T r_acc, r_acc = D2 p
+        g = self._jtv(y, lin.crossing)
+        gd = w_rot * lin.r_rot
+        s = self.lam_rot * lin.r_smooth
+        gd[:, 1:] += s
+        gd[:, :-1] -= _mv(lin.relative, s)
+        g[..., :JOINT_COUNT] += _mv(lin.glob, gd)  # to the world frame
+        g[:, :held] = 0.0
+        return g
+
+    def _pcg(self, g: np.ndarray, hessian_vector, precondition: np.ndarray) -> tuple[np.ndarray, int]:
+        """_Window.step's preconditioned conjugate gradients on H x = -g, the same iterations."""
+        settings = self.settings
+        r = -g
+        x = np.zeros_like(r)
+        z = _mv(precondition, r)
+        q = z.copy()
+        rz = float(np.vdot(r, z))
+        b_norm = np.sqrt(float(np.vdot(r, r)))
+        iterations = 0
+        if b_norm > 0:
+            for iterations in range(1, settings.cg_iterations + 1):
+                h = hessian_vector(q)
+                curvature = float(np.vdot(q, h))
+                if curvature <= 0:
+                    break
+                alpha = rz / curvature
+                x += alpha * q
+                r -= alpha * h
+                if iterations == settings.cg_iterations or np.sqrt(float(np.vdot(r, r))) < settings.cg_tolerance * b_norm:
+                    break
+                z = _mv(precondition, r)
+                rz_new = float(np.vdot(r, z))
+                q *= rz_new / rz
+                q += z
+                rz = rz_new
+        return x, iterations
+
+    @staticmethod
+    def _jv(x: np.ndarray, crossing: np.ndarray) -> np.ndarray:
+        """_Window.jv: position increments (3, n, 24) from x (3, n, 25) (world rotation increments | translation)."""
+        return _mv(crossing, x @ _JV_SPREAD) @ _JV_GATHER
+
+    @staticmethod
+    def _jtv(y: np.ndarray, crossing: np.ndarray) -> np.ndarray:
+        """_Window.jtv: forces y (3, n, 24) -> (3, n, 25): the moments about each joint | the total force."""
+        return _mv(crossing, y @ _JT_SPREAD) @ _JT_GATHER
+
+    def _preconditioner(self, w_pos: np.ndarray, w_rot: np.ndarray, rel: np.ndarray, n: int, held: int,
+                        damping: float) -> np.ndarray:
+        """_Window.preconditioner's inverse 3x3 blocks, the translation's as a block too, zero on held
+        frames: (3, 3, n, 25). The lever sums (_Window._levers) over the (joint, ancestor) pairs directly."""
+        w = w_pos + (6.0 * self.lam_acc if n > 2 else 0.0)
+        arms = rel @ _PAIR_DIFF  # (3, n, P): p_j - p_k
+        weighted = (w @ _PAIR_FROM_J) * arms
+        levers = ((weighted[:, None] * arms[None]).reshape(-1, _PAIR_COUNT) @ _PAIR_ONTO_K).reshape(3, 3, n, JOINT_COUNT)
+        iso = np.einsum("iifj->fj", levers)  # sum w |r|^2
+        iso += w_rot
+        iso += (2.0 * self.lam_rot if n > 1 else 0.0) + damping
+        block = np.multiply(_EYE3, iso)
+        block -= levers
+        out = np.empty((3, 3, n, JOINT_COUNT + 1))
+        _inv3_sym_small(block, out[..., :JOINT_COUNT])
+        np.multiply(_EYE3[..., 0], 1.0 / (w.sum(1) + damping), out=out[..., JOINT_COUNT])
+        out[:, :, :held] = 0.0
+        return out
+
+
 # ---- layout conversions -----------------------------------------------------------------------------
 def _to_cm(problem: Problem, start: int, stop: int) -> dict:
     sl = slice(start, stop)
@@ -742,6 +1066,62 @@ def run_speeds(points: np.ndarray, time: np.ndarray) -> np.ndarray:
 
 
 # ---- online --------------------------------------------------------------------------------------------
+_FRAME_SHAPES = {"rotations": (JOINT_COUNT, 3, 3), "rotation_weight": (JOINT_COUNT,), "positions": (JOINT_COUNT, 3),
+                 "position_weight": (JOINT_COUNT,), "init_rotation": (JOINT_COUNT, 3, 3), "init_trans": (3,),
+                 "contacts": (len(FOOT_CONTACTS),), "feet": (len(FOOT_CONTACTS), 3)}
+_FRAME_FINITE = ("rotations", "rotation_weight", "position_weight", "init_rotation", "init_trans")
+
+
+@dataclass(frozen=True)
+class OnlineFrame:
+    """One arriving frame for the online smoother (OnlineSmoothing.push): one row of a Problem.
+
+    rotations: (24, 3, 3) observed local rotations O; rotation_weight: (24,) >= 0.
+    positions: (24, 3) m position targets (NaN where none); position_weight: (24,) >= 0.
+    init_rotation: (24, 3, 3), init_trans: (3,) m: where this frame's solve starts (the smoother adds the
+    previous frame's correction on top). contacts: (4,) bool, feet: (4, 3) m, FOOT_CONTACTS order: the
+    contact flags and the merged observation's foot joints, from which the causal Eq. 2 targets come.
+    The arrays are converted (float64, bool) and checked here, once: a wrong shape is the caller's
+    mistake (UsageError); NaN, infinity or a negative weight is bad data (InputError)."""
+
+    rotations: np.ndarray
+    rotation_weight: np.ndarray
+    positions: np.ndarray
+    position_weight: np.ndarray
+    init_rotation: np.ndarray
+    init_trans: np.ndarray
+    contacts: np.ndarray
+    feet: np.ndarray
+
+    def __post_init__(self) -> None:
+        for name, shape in _FRAME_SHAPES.items():
+            value = np.asarray(getattr(self, name), bool if name == "contacts" else np.float64)
+            if value.shape != shape:
+                raise UsageError(f"OnlineFrame.{name} must be {shape}, not {value.shape}")
+            object.__setattr__(self, name, value)
+        # one sum per array (NaN and infinity survive a sum); the arrays one by one only to name the culprit
+        if not math.isfinite(sum(float(getattr(self, name).sum()) for name in _FRAME_FINITE)):
+            for name in _FRAME_FINITE:
+                if not np.isfinite(getattr(self, name)).all():
+                    raise InputError(f"OnlineFrame.{name} holds NaN or infinity")
+        if min(self.rotation_weight.min(), self.position_weight.min()) < 0:
+            raise InputError("OnlineFrame weights must be >= 0")
+        if self.contacts.any() and not np.isfinite(self.feet[self.contacts]).all():
+            raise InputError("OnlineFrame.feet holds NaN or infinity on a foot flagged in contact")
+
+
+@dataclass(frozen=True)
+class SmoothedFrame:
+    """One frame out of the online smoother. index: its number in the stream (0: the first pushed);
+    local: (24, 3, 3) local rotations; trans: (3,) m; target_used: (4,) bool, FOOT_CONTACTS order, where an
+    Eq. 2 target held that foot (a flagged contact whose run passed the tests so far)."""
+
+    index: int
+    local: np.ndarray
+    trans: np.ndarray
+    target_used: np.ndarray
+
+
 class FixedLagSmoother:
     """The objective over a sliding window, causal: frame n is final once frame n + lag has arrived.
 
@@ -750,7 +1130,9 @@ class FixedLagSmoother:
     from its observation carrying the previous frame's correction. Eq. 2 targets are causal: a contact
     run's target is the running mean of its foot positions from the onset up to the newest frame, and a run
     is dropped while it fails contact_targets' tests on the frames seen so far (the spread: for good; the
-    speed, measured backwards over speed_window_frames: while most of its frames so far are fast)."""
+    speed, measured backwards over speed_window_frames: while most of its frames so far are fast).
+    ``stream()`` gives the incremental form (one frame in, the frames that became final out); ``run()``
+    streams a recorded Problem through it."""
 
     def __init__(self, offsets: np.ndarray, dt: float, *, weights: SmoothingWeights = SmoothingWeights(),
                  lag_frames: int = 6, history_frames: int | None = None, cg_iterations: int = 3,
@@ -758,88 +1140,273 @@ class FixedLagSmoother:
         if lag_frames < 1:
             raise UsageError(f"the lag must be at least one frame, not {lag_frames}")
         self.offsets = np.asarray(offsets, np.float64)
+        if self.offsets.shape != (JOINT_COUNT, 3):
+            raise UsageError(f"the skeleton offsets must be ({JOINT_COUNT}, 3), not {self.offsets.shape}")
         self.dt = float(dt)
+        if not np.isfinite(self.dt) or self.dt <= 0:
+            raise UsageError(f"the frame step must be positive, not {dt}")
         self.weights = weights
         self.lag = int(lag_frames)
         self.history = int(history_frames if history_frames is not None else max(3, self.lag))
+        if self.history < 0:
+            raise UsageError(f"the history must be >= 0 frames, not {history_frames}")
         self.settings = SolverSettings(gn_iterations=1, cg_iterations=cg_iterations)
         self.max_spread_m = max_spread_m
         self.max_speed_m_s = max_speed_m_s
         self.stats = SolveStats(windows=0)
         self.targets_used: np.ndarray | None = None
 
+    def stream(self) -> OnlineSmoothing:
+        """A new online smoothing with this smoother's settings, fed one frame at a time (OnlineSmoothing)."""
+        return OnlineSmoothing(self)
+
     def run(self, problem: Problem, contacts: np.ndarray, feet: np.ndarray,
             progress: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, np.ndarray, list[float]]:
         """Stream a recorded problem frame by frame, as a live session would; returns (local rotations
-        (T, 24, 3, 3), trans (T, 3), seconds spent per arriving frame). problem.foot_targets is ignored:
-        the targets come causally from ``contacts`` (T, 4) and ``feet`` (T, 4, 3), the foot joints of the
-        merged observation."""
+        (T, 24, 3, 3), trans (T, 3), seconds spent per arriving frame: making its OnlineFrame and pushing
+        it). problem.foot_targets is ignored: the targets come causally from ``contacts`` (T, 4) and
+        ``feet`` (T, 4, 3), the foot joints of the merged observation. Sets ``targets_used`` (T, 4)."""
         import time as clock
 
         validate_problem(problem)
         t = problem.frame_count
-        cm = _to_cm(problem, 0, t)
-        out_local = cm["rot_init"].copy()
-        out_trans = cm["trans_init"].copy()
-        foot = np.zeros((len(FOOT_CONTACTS), 3, t))
-        foot_w = np.zeros((len(FOOT_CONTACTS), t))
-        run_start = np.full(len(FOOT_CONTACTS), -1)
-        run_sum = np.zeros((len(FOOT_CONTACTS), 3))
-        rejected = np.zeros(len(FOOT_CONTACTS), bool)
-        fast = np.zeros(len(FOOT_CONTACTS), int)  # frames of the current run so far that moved too fast
-        timed = np.zeros(len(FOOT_CONTACTS), int)  # frames of the current run so far with a speed
-        used = np.zeros((t, len(FOOT_CONTACTS)), bool)
-        speed_span = speed_window_frames(self.dt)
         contacts = np.asarray(contacts, bool)
         feet = np.asarray(feet, np.float64)
+        if contacts.shape != (t, len(FOOT_CONTACTS)) or feet.shape != (t, len(FOOT_CONTACTS), 3):
+            raise UsageError(f"contacts must be ({t}, 4) and feet ({t}, 4, 3), not {contacts.shape} and {feet.shape}")
+        out_local = np.empty((t, JOINT_COUNT, 3, 3))
+        out_trans = np.empty((t, 3))
+        used = np.zeros((t, len(FOOT_CONTACTS)), bool)
+
+        def keep(frames: list[SmoothedFrame]) -> None:
+            for f in frames:
+                out_local[f.index], out_trans[f.index], used[f.index] = f.local, f.trans, f.target_used
+
+        online = self.stream()
         per_frame: list[float] = []
         for n in range(t):
             began = clock.perf_counter()
-            # causal Eq. 2 targets
-            for k in range(len(FOOT_CONTACTS)):
-                if not contacts[n, k]:
-                    run_start[k] = -1
-                    continue
-                if run_start[k] < 0:
-                    run_start[k], run_sum[k], rejected[k], fast[k], timed[k] = n, 0.0, False, 0, 0
-                run_sum[k] += feet[n, k]
-                mean = run_sum[k] / (n - run_start[k] + 1)
-                if np.linalg.norm(feet[n, k] - mean) > self.max_spread_m:
-                    rejected[k] = True  # the flag stayed on while the foot moved: not a plant
-                back = max(run_start[k], n - speed_span)
-                if n > back:
-                    timed[k] += 1
-                    fast[k] += np.linalg.norm(feet[n, k] - feet[back, k]) > self.max_speed_m_s * (n - back) * self.dt
-                lo = max(run_start[k], n - self.lag - self.history)
-                if rejected[k] or 2 * fast[k] > timed[k]:
-                    foot_w[k, lo:n + 1] = 0.0
-                else:
-                    foot[k, :, lo:n + 1] = mean[:, None]
-                    foot_w[k, lo:n + 1] = 1.0
-            if n > 0:  # the new frame starts from its observation with the previous frame's correction
-                carry = _tmatmul(cm["rot_init"][..., n - 1:n], out_local[..., n - 1:n])
-                out_local[..., n:n + 1] = _matmul(cm["rot_init"][..., n:n + 1], carry)
-                out_trans[:, n] = cm["trans_init"][:, n] + out_trans[:, n - 1] - cm["trans_init"][:, n - 1]
-            lo = max(0, n - self.lag - self.history)
-            first_free = max(0, n - self.lag)
-            window_cm = {key: (value[..., lo:n + 1] if key != "offsets" else value) for key, value in cm.items()}
-            window_cm["foot"] = foot[..., lo:n + 1]
-            window_cm["foot_w"] = foot_w[:, lo:n + 1]
-            window_cm["rot_init"] = out_local[..., lo:n + 1]
-            window_cm["trans_init"] = out_trans[:, lo:n + 1]
-            fixed = np.arange(lo, n + 1) < first_free
-            window = _Window(window_cm, self.weights, self.dt, fixed)
-            iterations, _ = window.step(self.settings, line_search=False)
-            out_local[..., first_free:n + 1] = window.local[..., first_free - lo:]
-            out_trans[:, first_free:n + 1] = window.trans[:, first_free - lo:]
-            if n - self.lag >= 0:
-                used[n - self.lag] = foot_w[:, n - self.lag] > 0
-            self.stats.windows += 1
-            self.stats.gn_steps += 1
-            self.stats.cg_steps += iterations
+            final = online.push(OnlineFrame(
+                rotations=problem.rotations[n], rotation_weight=problem.rotation_weight[n],
+                positions=problem.positions[n], position_weight=problem.position_weight[n],
+                init_rotation=problem.init_rotations[n], init_trans=problem.init_trans[n],
+                contacts=contacts[n], feet=feet[n]))
             per_frame.append(clock.perf_counter() - began)
+            keep(final)
             if progress is not None and (n % 500 == 0 or n == t - 1):
                 progress(n + 1, t)
-        used[max(0, t - self.lag):] = (foot_w[:, max(0, t - self.lag):] > 0).T
+        keep(online.finish())
+        self.stats.windows += online.stats.windows
+        self.stats.gn_steps += online.stats.gn_steps
+        self.stats.cg_steps += online.stats.cg_steps
         self.targets_used = used
-        return out_local.transpose(3, 0, 1, 2), out_trans.T, per_frame
+        return out_local, out_trans, per_frame
+
+
+class OnlineSmoothing:
+    """The state of one online smoothing (FixedLagSmoother.stream): push() one OnlineFrame at a time and
+    get back the frames that became final (frame n - lag on pushing frame n), latest() for the newest
+    frame's current estimate, finish() for the last lag frames at the end of the take.
+
+    Memory is bounded whatever the take's length: every array of the state spans at most
+    2 x (lag + history + 1) frames (the window slides through a buffer twice its length and is moved back
+    to the front when it reaches the end), the causal targets' speed test keeps speed_window_frames."""
+
+    def __init__(self, smoother: FixedLagSmoother):
+        self._smoother = smoother
+        self.lag = smoother.lag
+        self.history = smoother.history
+        self.stats = SolveStats(windows=0)
+        self._window = self.lag + self.history + 1
+        capacity = 2 * self._window
+        contacts = len(FOOT_CONTACTS)
+        # the window's frames, component-first (component, frame, joint): a contiguous run of frames is a
+        # view, and (frame, joint) flattens to one batch axis for the rotation kernels
+        self._obs = np.zeros((3, 3, capacity, JOINT_COUNT))  # observed local rotations O
+        self._rot_w = np.zeros((capacity, JOINT_COUNT))
+        self._pos = np.zeros((3, capacity, JOINT_COUNT))  # position targets, 0 where none
+        self._pos_w = np.zeros((capacity, JOINT_COUNT))  # their weights, 0 where none
+        self._foot = np.zeros((3, capacity, contacts))  # causal Eq. 2 targets
+        self._foot_w = np.zeros((capacity, contacts))
+        self._local = np.zeros((3, 3, capacity, JOINT_COUNT))  # the estimate: final on held frames
+        self._trans = np.zeros((3, capacity))
+        self._init_rotation = np.zeros((JOINT_COUNT, 3, 3))  # the newest frame's start, for the next one's
+        self._init_trans = np.zeros(3)
+        self._start = 0  # buffer index of the window's oldest frame
+        self._count = 0  # frames in the window
+        self._frames = 0  # frames pushed
+        self._finished = False
+        # causal Eq. 2 targets, per contact: the current run's onset (-1: none), sum of foot positions,
+        # whether it failed the spread test, its frames so far that moved too fast and that had a speed
+        self._run_start = [-1] * contacts
+        self._run_sum = [[0.0, 0.0, 0.0] for _ in range(contacts)]
+        self._rejected = [False] * contacts
+        self._fast = [0] * contacts
+        self._timed = [0] * contacts
+        self._speed_span = speed_window_frames(smoother.dt)
+        # the newest speed_span + 1 frames' feet (4 x 3 floats each), by frame % length
+        self._feet: list[list[list[float]]] = [[]] * (self._speed_span + 1)
+        self._kernel = _LagWindow(smoother.offsets, smoother.weights, smoother.dt, smoother.settings)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the state's arrays: the same after ten frames and after ten hours."""
+        return sum(v.nbytes for v in vars(self).values() if isinstance(v, np.ndarray))
+
+    @property
+    def frames_pushed(self) -> int:
+        """Frames pushed so far: the next frame's index."""
+        return self._frames
+
+    def push(self, frame: OnlineFrame) -> list[SmoothedFrame]:
+        """Add the newest frame, take one Gauss-Newton step over the window; returns the frames that became
+        final with it: frame n - lag on pushing frame n, none during the first lag frames."""
+        if self._finished:
+            raise UsageError("this online smoothing has finished: start a new one with FixedLagSmoother.stream()")
+        if not isinstance(frame, OnlineFrame):
+            raise UsageError(f"push takes an OnlineFrame, not {type(frame).__name__}")
+        n = self._frames
+        self._append(frame)
+        self._frames += 1
+        self._update_targets(n, frame)
+        iterations = self._solve_window(n)
+        self.stats.windows += 1
+        self.stats.gn_steps += 1
+        self.stats.cg_steps += iterations
+        return [self._frame(n - self.lag)] if n >= self.lag else []
+
+    def latest(self) -> SmoothedFrame:
+        """The newest frame's current estimate (not final: the next lag frames still move it), for a
+        display that wants no lag."""
+        if self._frames == 0:
+            raise UsageError("no frame has been pushed yet")
+        return self._frame(self._frames - 1)
+
+    def finish(self) -> list[SmoothedFrame]:
+        """The frames not yet final (the last lag, or all of a take shorter than that), as they stand: the
+        end of the take. Pushing after this is refused; finishing again returns nothing."""
+        if self._finished:
+            return []
+        self._finished = True
+        return [self._frame(i) for i in range(max(0, self._frames - self.lag), self._frames)]
+
+    # the window's buffers
+    def _index(self, frame: int) -> int:
+        """Buffer index of a frame in the window."""
+        return self._start + self._count - (self._frames - frame)
+
+    def _append(self, frame: OnlineFrame) -> None:
+        """The frame into the window's buffers (the oldest frame out once the window is full), starting
+        from its observation with the previous frame's correction."""
+        if self._count == self._window:  # the oldest frame leaves the window
+            self._start += 1
+            self._count -= 1
+        if self._start + self._count == self._obs.shape[2]:  # the end of the buffer: back to the front
+            keep = slice(self._start, self._start + self._count)
+            for buffer in (self._obs, self._local):
+                buffer[:, :, :self._count] = buffer[:, :, keep]
+            for buffer in (self._pos, self._foot, self._trans):
+                buffer[:, :self._count] = buffer[:, keep]
+            for buffer in (self._rot_w, self._pos_w, self._foot_w):
+                buffer[:self._count] = buffer[keep]
+            self._start = 0
+        b = self._start + self._count
+        self._count += 1
+        self._obs[:, :, b] = frame.rotations.transpose(1, 2, 0)
+        self._rot_w[b] = frame.rotation_weight
+        self._pos[:, b] = frame.positions.T
+        self._pos_w[b] = frame.position_weight
+        known = np.isfinite(frame.positions).all(-1)
+        if not known.all():  # no target there: 0, and no weight
+            self._pos[:, b, ~known] = 0.0
+            self._pos_w[b, ~known] = 0.0
+        self._foot[:, b] = 0.0
+        self._foot_w[b] = 0.0
+        if self._count > 1:
+            previous = self._local[:, :, b - 1].transpose(2, 0, 1)
+            carry = np.matmul(self._init_rotation.transpose(0, 2, 1), previous)
+            self._local[:, :, b] = np.matmul(frame.init_rotation, carry).transpose(1, 2, 0)
+            self._trans[:, b] = frame.init_trans + self._trans[:, b - 1] - self._init_trans
+        else:
+            self._local[:, :, b] = frame.init_rotation.transpose(1, 2, 0)
+            self._trans[:, b] = frame.init_trans
+        self._init_rotation = frame.init_rotation
+        self._init_trans = frame.init_trans
+
+    def _update_targets(self, n: int, frame: OnlineFrame) -> None:
+        """Causal Eq. 2 targets over the window (class docstring of FixedLagSmoother). Four feet of three
+        coordinates: plain floats, the window's rows written once per foot."""
+        s = self._smoother
+        feet = frame.feet.tolist()
+        span = len(self._feet)
+        self._feet[n % span] = feet
+        first = self._frames - self._count  # the window's oldest frame
+        hi = self._index(n) + 1
+        for k, on in enumerate(frame.contacts.tolist()):
+            if not on:
+                self._run_start[k] = -1
+                continue
+            if self._run_start[k] < 0:
+                self._run_start[k], self._run_sum[k], self._rejected[k], self._fast[k], self._timed[k] = \
+                    n, [0.0, 0.0, 0.0], False, 0, 0
+            foot, total = feet[k], self._run_sum[k]
+            for a in range(3):
+                total[a] += foot[a]
+            frames = n - self._run_start[k] + 1
+            mean = [v / frames for v in total]
+            if math.dist(foot, mean) > s.max_spread_m:
+                self._rejected[k] = True  # the flag stayed on while the foot moved: not a plant
+            back = max(self._run_start[k], n - self._speed_span)
+            if n > back:
+                self._timed[k] += 1
+                if math.dist(foot, self._feet[back % span][k]) > s.max_speed_m_s * (n - back) * s.dt:
+                    self._fast[k] += 1
+            lo = self._index(max(self._run_start[k], first))
+            if self._rejected[k] or 2 * self._fast[k] > self._timed[k]:
+                self._foot_w[lo:hi, k] = 0.0
+            else:
+                self._foot[:, lo:hi, k] = np.array(mean)[:, None]
+                self._foot_w[lo:hi, k] = 1.0
+
+    def _frame(self, frame: int) -> SmoothedFrame:
+        """A frame of the window as it stands, copied out of the buffers."""
+        b = self._index(frame)
+        return SmoothedFrame(index=frame, local=self._local[:, :, b].transpose(2, 0, 1).copy(),
+                             trans=self._trans[:, b].copy(), target_used=self._foot_w[b] > 0)
+
+    # one window's Gauss-Newton step
+    def _solve_window(self, n: int) -> int:
+        """One Gauss-Newton step over the window, frames before n - lag held; returns the CG iterations.
+        _LagWindow takes it on the newest frames; an all-free window of BANDED_MIN_FRAMES or more (a lag that
+        long) goes to _Window, which preconditions it along time."""
+        free = min(self._count, self.lag + 1)
+        held = self._count - free
+        if held == 0 and self._count >= BANDED_MIN_FRAMES:
+            return self._solve_generic()
+        held = min(held, HELD_FRAMES_THAT_MATTER)
+        w = slice(self._start + self._count - free - held, self._start + self._count)
+        return self._kernel.step(self._local[:, :, w], self._trans[:, w], self._obs[:, :, w], self._rot_w[w],
+                                 self._pos[:, w], self._pos_w[w], self._foot[:, w], self._foot_w[w], held)
+
+    def _solve_generic(self) -> int:
+        """The step by _Window, on the whole window in its layout."""
+        s = self._smoother
+        window = slice(self._start, self._start + self._count)
+        held = max(0, self._count - (self.lag + 1))
+        cm = {
+            "offsets": s.offsets,
+            "rot_obs": np.ascontiguousarray(self._obs[:, :, window].transpose(3, 0, 1, 2)),
+            "rot_w": np.ascontiguousarray(self._rot_w[window].T),
+            "pos": np.ascontiguousarray(self._pos[:, window].transpose(2, 0, 1)),
+            "pos_w": np.ascontiguousarray(self._pos_w[window].T),
+            "foot": np.ascontiguousarray(self._foot[:, window].transpose(2, 0, 1)),
+            "foot_w": np.ascontiguousarray(self._foot_w[window].T),
+            "rot_init": np.ascontiguousarray(self._local[:, :, window].transpose(3, 0, 1, 2)),
+            "trans_init": np.ascontiguousarray(self._trans[:, window]),
+        }
+        solver = _Window(cm, s.weights, s.dt, np.arange(self._count) < held)
+        iterations, _ = solver.step(s.settings, line_search=False)
+        free = slice(self._start + held, self._start + self._count)
+        self._local[:, :, free] = solver.local[..., held:].transpose(1, 2, 3, 0)
+        self._trans[:, free] = solver.trans[:, held:]
+        return iterations

@@ -5,7 +5,7 @@ import pytest
 
 from body.contacts import contact_points
 from body.skeleton import REST_TO_WORLD, forward_kinematics, pose_to_matrices, skeleton_from_height
-from core.errors import UsageError
+from core.errors import InputError, UsageError
 from core.rotations import matrix_to_quat, quat_to_axis_angle
 from fusion import solve as S
 
@@ -43,7 +43,8 @@ def problem_for(rotations, trans, *, obs_rotations=None, positions=None, positio
         init_rotations=rotations, init_trans=trans)
 
 
-def window_of(problem, weights=S.SmoothingWeights()):
+def window_of(problem, weights=None):
+    weights = S.SmoothingWeights() if weights is None else weights
     return S._Window(S._to_cm(problem, 0, problem.frame_count), weights, 1.0 / FPS)
 
 
@@ -234,3 +235,223 @@ def test_online_smoother_is_causal_with_its_lag():
     final = 80 - lag
     assert np.array_equal(first[:final], second[:final]) and np.array_equal(first_t[:final], second_t[:final])
     assert not np.allclose(first_t[final:], second_t[final:])
+
+
+# ---- the online smoother as a stream (FixedLagSmoother.stream) --------------------------------------------
+def online_problem(take: int = 150, seed: int = 11):
+    """A noisy walk with position data (a hole in it) and a contact run of each kind: two planted (used),
+    one whose foot moves too fast and one whose foot spreads away (both refused by the causal tests);
+    its first ``take`` frames (of 150)."""
+    frames = 150
+    rng = np.random.default_rng(seed)
+    truth = smooth_pose(frames, seed=seed)
+    trans = walk_trans(frames)
+    joints = forward_kinematics(SKELETON, truth, trans).positions
+    positions = joints + rng.normal(0, 0.01, joints.shape)
+    positions[40:50, 3:9] = np.nan
+    observed = pose_to_matrices(truth + rng.normal(0, 0.02, truth.shape))
+    problem = problem_for(pose_to_matrices(truth + rng.normal(0, 0.03, truth.shape)), trans + 0.01,
+                          obs_rotations=observed, positions=positions, position_weight=0.1)
+    feet = contact_points(joints).copy()
+    contacts = np.zeros((frames, 4), bool)
+    contacts[20:80, 0] = True
+    feet[20:80, 0] = feet[20, 0] + rng.normal(0, 0.002, (60, 3))  # planted
+    contacts[30:60, 2] = True
+    feet[30:60, 2, 0] += np.linspace(0, 0.3, 30)  # 0.6 m/s: too fast for a plant
+    contacts[90:150, 1] = True
+    feet[90:150, 1] = feet[90, 1] + np.linspace(0, 0.35, 60)[:, None] * [0, 1, 0]  # slow, but 15 cm from its mean
+    contacts[100:150, 3] = True
+    feet[100:150, 3] = feet[100, 3]  # planted
+    cut = S.Problem(**{k: (v if k == "offsets" else v[:take]) for k, v in problem.__dict__.items()})
+    return cut, contacts[:take], feet[:take]
+
+
+def reference_online(smoother, problem, contacts, feet):
+    """FixedLagSmoother.run as it was before the stream and the lean window (kept as the reference): each
+    frame's window of lag + history + 1 frames solved by _Window. Returns (local, trans, targets used)."""
+    t = problem.frame_count
+    cm = S._to_cm(problem, 0, t)
+    out_local, out_trans = cm["rot_init"].copy(), cm["trans_init"].copy()
+    foot, foot_w = np.zeros((4, 3, t)), np.zeros((4, t))
+    run_start, run_sum = np.full(4, -1), np.zeros((4, 3))
+    rejected, fast, timed = np.zeros(4, bool), np.zeros(4, int), np.zeros(4, int)
+    used = np.zeros((t, 4), bool)
+    span = S.speed_window_frames(smoother.dt)
+    lag, history = smoother.lag, smoother.history
+    for n in range(t):
+        for k in range(4):
+            if not contacts[n, k]:
+                run_start[k] = -1
+                continue
+            if run_start[k] < 0:
+                run_start[k], run_sum[k], rejected[k], fast[k], timed[k] = n, 0.0, False, 0, 0
+            run_sum[k] += feet[n, k]
+            mean = run_sum[k] / (n - run_start[k] + 1)
+            if np.linalg.norm(feet[n, k] - mean) > smoother.max_spread_m:
+                rejected[k] = True
+            back = max(run_start[k], n - span)
+            if n > back:
+                timed[k] += 1
+                fast[k] += np.linalg.norm(feet[n, k] - feet[back, k]) > smoother.max_speed_m_s * (n - back) * smoother.dt
+            lo = max(run_start[k], n - lag - history)
+            if rejected[k] or 2 * fast[k] > timed[k]:
+                foot_w[k, lo:n + 1] = 0.0
+            else:
+                foot[k, :, lo:n + 1] = mean[:, None]
+                foot_w[k, lo:n + 1] = 1.0
+        if n > 0:
+            carry = S._tmatmul(cm["rot_init"][..., n - 1:n], out_local[..., n - 1:n])
+            out_local[..., n:n + 1] = S._matmul(cm["rot_init"][..., n:n + 1], carry)
+            out_trans[:, n] = cm["trans_init"][:, n] + out_trans[:, n - 1] - cm["trans_init"][:, n - 1]
+        lo, first_free = max(0, n - lag - history), max(0, n - lag)
+        window_cm = {key: (value[..., lo:n + 1] if key != "offsets" else value) for key, value in cm.items()}
+        window_cm.update(foot=foot[..., lo:n + 1], foot_w=foot_w[:, lo:n + 1], rot_init=out_local[..., lo:n + 1],
+                         trans_init=out_trans[:, lo:n + 1])
+        window = S._Window(window_cm, smoother.weights, smoother.dt, np.arange(lo, n + 1) < first_free)
+        window.step(smoother.settings, line_search=False)
+        out_local[..., first_free:n + 1] = window.local[..., first_free - lo:]
+        out_trans[:, first_free:n + 1] = window.trans[:, first_free - lo:]
+        if n >= lag:
+            used[n - lag] = foot_w[:, n - lag] > 0
+    used[max(0, t - lag):] = (foot_w[:, max(0, t - lag):] > 0).T
+    return out_local.transpose(3, 0, 1, 2), out_trans.T, used
+
+
+def frames_of(problem, contacts, feet):
+    for n in range(problem.frame_count):
+        yield S.OnlineFrame(rotations=problem.rotations[n], rotation_weight=problem.rotation_weight[n],
+                            positions=problem.positions[n], position_weight=problem.position_weight[n],
+                            init_rotation=problem.init_rotations[n], init_trans=problem.init_trans[n],
+                            contacts=contacts[n], feet=feet[n])
+
+
+def test_pushing_frames_one_by_one_gives_what_run_gives_each_frame_once_lag_frames_late():
+    problem, contacts, feet = online_problem(60)
+    smoother = S.FixedLagSmoother(SKELETON.offsets, 1 / FPS, lag_frames=6)
+    local, trans, _ = smoother.run(problem, contacts, feet)
+    online = smoother.stream()
+    final = []
+    for n, frame in enumerate(frames_of(problem, contacts, feet)):
+        out = online.push(frame)
+        assert [f.index for f in out] == ([n - 6] if n >= 6 else [])
+        final += out
+    final += online.finish()
+    assert [f.index for f in final] == list(range(60))
+    assert np.array_equal(np.stack([f.local for f in final]), local)
+    assert np.array_equal(np.stack([f.trans for f in final]), trans)
+    assert np.array_equal(np.stack([f.target_used for f in final]), smoother.targets_used)
+
+
+@pytest.mark.parametrize("lag, history", [(6, None), (2, 5), (70, None)])
+def test_the_online_smoother_takes_the_reference_loops_steps(monkeypatch, lag, history):
+    # the lean window (float64 CG) against the old loop over _Window, run in float64 too: the same steps to
+    # rounding. A lag of 70 frames also goes through _Window itself (all-free windows of 64 frames or more).
+    problem, contacts, feet = online_problem()
+    smoother = S.FixedLagSmoother(SKELETON.offsets, 1 / FPS, lag_frames=lag, history_frames=history)
+    float32 = reference_online(smoother, problem, contacts, feet)
+    monkeypatch.setattr(S, "CG_DTYPE", np.float64)
+    local, trans, _ = smoother.run(problem, contacts, feet)
+    ref_local, ref_trans, ref_used = reference_online(smoother, problem, contacts, feet)
+    assert np.abs(local - ref_local).max() < 1e-9 and np.abs(trans - ref_trans).max() < 1e-9
+    assert np.array_equal(smoother.targets_used, ref_used)
+    assert ref_used[:, 0].sum() > 30 and ref_used[:, 3].sum() > 30  # the planted runs held their feet
+    assert not ref_used[40:60, 2].any() and not ref_used[145:, 1].any()  # the fast and the spreading one did not
+    # and within float32 rounding of the old loop as it ran (its CG in float32)
+    assert np.abs(local - float32[0]).max() < 1e-5 and np.abs(trans - float32[1]).max() < 1e-5
+
+
+def test_the_lean_window_takes_the_generic_windows_step_from_two_held_frames(monkeypatch):
+    # _LagWindow sees the two newest held frames; _Window the whole history: the same step (the older
+    # frames enter the objective only through constant terms)
+    import copy
+
+    monkeypatch.setattr(S, "CG_DTYPE", np.float64)
+    problem, contacts, feet = online_problem(60)
+    online = S.FixedLagSmoother(SKELETON.offsets, 1 / FPS, lag_frames=4, history_frames=8).stream()
+    frames = list(frames_of(problem, contacts, feet))
+    for frame in frames[:40]:
+        online.push(frame)
+    online._append(frames[40])
+    online._frames += 1
+    online._update_targets(40, frames[40])
+    lean, generic = copy.deepcopy(online), copy.deepcopy(online)
+    lean._solve_window(40)
+    generic._solve_generic()
+    window = slice(online._start, online._start + online._count)
+    assert np.abs(lean._local[:, :, window] - generic._local[:, :, window]).max() < 1e-12
+    assert np.abs(lean._trans[:, window] - generic._trans[:, window]).max() < 1e-12
+    assert np.abs(lean._local[:, :, window] - online._local[:, :, window]).max() > 1e-6  # it did move
+
+
+def test_finish_returns_every_frame_of_a_take_shorter_than_the_lag():
+    problem, contacts, feet = online_problem(4)
+    smoother = S.FixedLagSmoother(SKELETON.offsets, 1 / FPS, lag_frames=6)
+    online = smoother.stream()
+    assert all(online.push(frame) == [] for frame in frames_of(problem, contacts, feet))
+    newest = online.latest()
+    rest = online.finish()
+    assert [f.index for f in rest] == [0, 1, 2, 3] and newest.index == 3
+    assert np.array_equal(rest[-1].local, newest.local)
+    local, trans, _ = smoother.run(problem, contacts, feet)
+    assert np.array_equal(np.stack([f.local for f in rest]), local)
+    assert np.array_equal(np.stack([f.trans for f in rest]), trans)
+    assert online.finish() == []  # nothing left
+
+
+def test_latest_is_the_newest_frame_and_a_copy_that_later_frames_leave_alone():
+    problem, contacts, feet = online_problem(30)
+    online = S.FixedLagSmoother(SKELETON.offsets, 1 / FPS, lag_frames=6).stream()
+    frames = list(frames_of(problem, contacts, feet))
+    for frame in frames[:20]:
+        online.push(frame)
+    seen = online.latest()
+    kept = seen.local.copy()
+    assert seen.index == 19
+    final = [f for frame in frames[20:] for f in online.push(frame)]
+    assert np.array_equal(seen.local, kept)
+    moved = next(f for f in final if f.index == 19)
+    assert not np.allclose(moved.local, seen.local)  # the lag frames after it still moved it
+
+
+def test_the_stream_state_does_not_grow_with_the_take():
+    problem, contacts, feet = online_problem(150)
+    online = S.FixedLagSmoother(SKELETON.offsets, 1 / FPS, lag_frames=6).stream()
+    sizes = []
+    for n, frame in enumerate(frames_of(problem, contacts, feet)):
+        online.push(frame)
+        if n in (40, 149):
+            sizes.append((online.nbytes, sorted(v.shape for v in vars(online).values() if isinstance(v, np.ndarray)),
+                          sorted(len(v) for v in vars(online).values() if isinstance(v, list))))
+    assert sizes[0] == sizes[1]
+    assert online.nbytes < 200_000  # about 2 x (lag + history + 1) frames of the window's arrays
+
+
+def test_bad_frames_and_misuse_of_the_stream_are_refused_with_a_clear_sentence():
+    problem, contacts, feet = online_problem(10)
+    frame = next(frames_of(problem, contacts, feet))
+    fields = {k: getattr(frame, k) for k in ("rotations", "rotation_weight", "positions", "position_weight",
+                                             "init_rotation", "init_trans", "contacts", "feet")}
+    nan_start = fields["init_rotation"].copy()
+    nan_start[3, 1, 1] = np.nan
+    with pytest.raises(InputError, match="init_rotation holds NaN"):
+        S.OnlineFrame(**{**fields, "init_rotation": nan_start})
+    with pytest.raises(UsageError, match=r"rotations must be \(24, 3, 3\), not \(23, 3, 3\)"):
+        S.OnlineFrame(**{**fields, "rotations": fields["rotations"][:23]})
+    with pytest.raises(UsageError, match=r"feet must be \(4, 3\)"):
+        S.OnlineFrame(**{**fields, "feet": fields["feet"][:, :2]})
+    with pytest.raises(InputError, match=">= 0"):
+        S.OnlineFrame(**{**fields, "position_weight": -fields["position_weight"] - 1.0})
+    lost_foot = fields["feet"].copy()
+    lost_foot[0] = np.nan
+    with pytest.raises(InputError, match="flagged in contact"):
+        S.OnlineFrame(**{**fields, "feet": lost_foot, "contacts": np.array([True, False, False, False])})
+    S.OnlineFrame(**{**fields, "feet": lost_foot, "contacts": np.zeros(4, bool)})  # a lost foot off contact is fine
+    online = S.FixedLagSmoother(SKELETON.offsets, 1 / FPS).stream()
+    with pytest.raises(UsageError, match="no frame has been pushed"):
+        online.latest()
+    with pytest.raises(UsageError, match="OnlineFrame"):
+        online.push(fields)
+    online.push(frame)
+    online.finish()
+    with pytest.raises(UsageError, match="has finished"):
+        online.push(frame)
