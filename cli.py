@@ -25,7 +25,12 @@ EXAMPLES = {
               "  python cli.py replay session.mcap --speed 1",
     "record": "python cli.py record xsens-mvn@udp://0.0.0.0:9763 xbus@serial:///dev/ttyUSB0?baud=921600 "
               "--out session.mcap --subject P01 --chair armchair-3 --meta room=lab2\n"
-              "  python cli.py record joycon@hid://057e:2007 --out joycon.mcap --duration 60",
+              "  python cli.py record joycon@hid://057e:2007 --out joycon.mcap --duration 60\n"
+              "  python cli.py record xsens-mvn@udp://0.0.0.0:9763 --out s.mcap --preview --save s.rrd",
+    "preview": "python cli.py preview xsens-mvn@udp://0.0.0.0:9763 --fits udp://127.0.0.1:9770 --chair chair.ply\n"
+               "  python cli.py preview session.mcap --speed 2\n"
+               "  python cli.py preview session.mcap --speed 0 --save session.rrd\n"
+               "  python cli.py preview xsens-mvn@udp://0.0.0.0:9763 --web --out today.mcap",
     "inspect": "python cli.py inspect session.mcap\n  python cli.py inspect session.mcap --check\n"
                "  python cli.py inspect session.mcap --report session-report.html",
     "calibrate": "python cli.py calibrate session.mcap --pose npose --at 2.0\n"
@@ -81,6 +86,24 @@ def _formatter(prog: str) -> argparse.HelpFormatter:
     return argparse.RawDescriptionHelpFormatter(prog, max_help_position=32)
 
 
+def preview_options(p: argparse.ArgumentParser, *, chair: bool) -> None:
+    """The view options `preview` and `record --preview` share."""
+    p.add_argument("--save", type=Path, metavar="FILE.rrd", help="save the view as a rerun recording (opens with `rerun FILE.rrd`)")
+    p.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 and print its URL "
+                                                      "(the default without a display)")
+    p.add_argument("--fits", metavar="FOLDER|udp://HOST:PORT",
+                   help="Kinect SMPL fits as they are made: a folder the fitter writes (BEHAVE layout) or JSON lines over UDP")
+    p.add_argument("--fits-offset", type=float, metavar="S", help="kinect time = session time + S (default 0: fits stamped "
+                                                                  "with session time)")
+    p.add_argument("--lag", type=float, default=0.1, metavar="S", help="the online fusion's fixed lag (default 0.1 s)")
+    p.add_argument("--height", type=float, metavar="M", help="the subject's standing height for the SMPL body (default 1.75 m)")
+    p.add_argument("--refresh", type=float, metavar="HZ", help="view refreshes per second (default 30)")
+    if chair:
+        p.add_argument("--chair", type=Path, metavar="MESH", help="the chair mesh (.ply/.obj/.stl/.off, metres)")
+        p.add_argument("--chair-pose", type=Path, metavar="P", help="its fitted poses (.npz or .json), averaged; "
+                                                                    "without it the mesh is taken as placed in the scene")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from devices.registry import KINDS
 
@@ -117,6 +140,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--chair", metavar="NAME|MESH.ply", help="the chair of the session: a name, or its scanned mesh file")
     p.add_argument("--body", action="append", default=[], metavar="KEY=METRES",
                    help="a body measurement, repeatable (height=1.78, shoe_length=0.28 ...)")
+    p.add_argument("--preview", action="store_true", help="show the live preview while recording (see `preview`)")
+    preview_options(p, chair=False)
+
+    p = job("preview", "Show devices and fused poses live in rerun: device health, the device skeleton and the SMPL body, "
+                       "the online-fused body against the Kinect fits, the chair and the contacts.")
+    p.add_argument("source", nargs="+", metavar="SOURCE",
+                   help="device specs KIND@URL as for `record` (recorded while shown, into --out), or one session file "
+                        "(.mcap) played on its own time base")
+    p.add_argument("--out", type=Path, metavar="SESSION.mcap",
+                   help="devices: where the session goes (default: a file in the temporary folder, path printed)")
+    p.add_argument("--duration", type=float, metavar="S", help="devices: stop after S seconds (default: until Ctrl-C)")
+    p.add_argument("--speed", type=float, default=1.0, metavar="X",
+                   help="a session file: play at X times real time (default 1; 0: as fast as possible)")
+    preview_options(p, chair=True)
 
     p = job("inspect", "Summarise a session as JSON: devices, samples, rates, duration, gaps, drops, clock offsets, metadata.")
     p.add_argument("session", type=Path, metavar="SESSION.mcap")
@@ -339,7 +376,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # job name -> its module in jobs/ (imported when run, so that `--help` and light jobs load little)
-JOBS = {name: f"jobs.{name}" for name in ("devices", "decode", "record", "inspect", "calibrate", "convert",
+JOBS = {name: f"jobs.{name}" for name in ("devices", "decode", "record", "preview", "inspect", "calibrate", "convert",
                                           "fuse", "replay", "dataset", "train", "model",
                                           "synth", "extend", "fill", "eval", "demo")}
 

@@ -19,8 +19,8 @@ p_0 = trans + offset_0, G_0 = L_0.
 """
 from __future__ import annotations
 
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Iterator, Mapping
 
 import numpy as np
 
@@ -84,7 +84,7 @@ class Skeleton:
         root_world = REST_TO_WORLD @ rest[0]
         return np.array([-root_world[0], -root_world[1], -lowest])
 
-    def end_site_positions(self, fk: "FKResult") -> dict[str, np.ndarray]:
+    def end_site_positions(self, fk: FKResult) -> dict[str, np.ndarray]:
         """World positions (..., 3) of every end site for a posed FKResult of this skeleton."""
         # p_site = p_joint + G_joint offset
         return {name: fk.positions[..., j, :] + np.einsum("...ij,j->...i", fk.rotations[..., j, :, :], off)
@@ -109,6 +109,10 @@ class FKResult:
 # (benchmarks/body.py): whole-array passes spent most of their time waiting for memory.
 FK_BLOCK_FRAMES = 4096
 RODRIGUES_BLOCK_FRAMES = 1024
+# Up to this many frames FK runs level by level of the tree (a few small matmuls per depth) instead of
+# the joint-by-joint frame-vectorised kernel, whose 46 einsum calls cost ~0.6 ms whatever the frame
+# count: what a live view or an online smoother does for one frame at a time.
+SMALL_FK_FRAMES = 16
 
 
 def _rodrigues_cm(v: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
@@ -244,6 +248,40 @@ def fk_component_major(local: np.ndarray, offsets: np.ndarray, trans: np.ndarray
     return rot, pos
 
 
+def tree_levels(parents: tuple[int, ...]) -> tuple[tuple[slice | np.ndarray, slice | np.ndarray], ...]:
+    """(joints, their parents) per depth of the tree below the root, as slices where the numbers run on
+    (SMPL numbers its joints level by level: eight levels, not 23 joints)."""
+    depth = [0] * len(parents)
+    for j in range(1, len(parents)):
+        depth[j] = depth[parents[j]] + 1
+
+    def index(values: list[int]) -> slice | np.ndarray:
+        contiguous = values == list(range(values[0], values[0] + len(values)))
+        return slice(values[0], values[0] + len(values)) if contiguous else np.array(values)
+
+    return tuple((index([j for j in range(len(parents)) if depth[j] == d]),
+                  index([parents[j] for j in range(len(parents)) if depth[j] == d]))
+                 for d in range(1, max(depth) + 1))
+
+
+_LEVELS: dict[tuple[int, ...], tuple] = {}
+
+
+def _small_fk(skeleton: Skeleton, local: np.ndarray, trans: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """FK of a few frames level by level: local (n, 24, 3, 3) -> (positions (n, 24, 3), global (n, 24, 3, 3))."""
+    levels = _LEVELS.get(skeleton.parents) or _LEVELS.setdefault(skeleton.parents, tree_levels(skeleton.parents))
+    by_joint = np.ascontiguousarray(local.transpose(1, 0, 2, 3))  # (24, n, 3, 3): a level is one slice
+    glob = np.empty_like(by_joint)
+    pos = np.empty(by_joint.shape[:2] + (3,))
+    offsets = np.asarray(skeleton.offsets, np.float64)
+    glob[0] = by_joint[0]
+    pos[0] = offsets[0] if trans is None else trans + offsets[0]
+    for joints, parents in levels:
+        np.matmul(glob[parents], by_joint[joints], out=glob[joints])
+        pos[joints] = pos[parents] + (glob[parents] @ offsets[joints][:, None, :, None])[..., 0]
+    return pos.transpose(1, 0, 2), glob.transpose(1, 0, 2, 3)
+
+
 def forward_kinematics(skeleton: Skeleton, pose: np.ndarray, trans: np.ndarray | None = None) -> FKResult:
     """Batched FK. pose: see pose_to_matrices, leading shape (...); trans: (..., 3) m or None (zero).
 
@@ -255,6 +293,10 @@ def forward_kinematics(skeleton: Skeleton, pose: np.ndarray, trans: np.ndarray |
     count = frames.shape[0]
     if trans is not None:
         trans = np.asarray(trans, dtype=np.float64).reshape(count, 3)
+    if 0 < count <= SMALL_FK_FRAMES and len(skeleton.parents) == JOINT_COUNT:
+        local = frames if form == "matrix" else pose_to_matrices(frames)
+        positions, rotations = _small_fk(skeleton, local, trans)
+        return FKResult(positions.reshape(lead + (JOINT_COUNT, 3)), rotations.reshape(lead + (JOINT_COUNT, 3, 3)))
     rot = np.empty((JOINT_COUNT, 3, 3, count))
     pos = np.empty((JOINT_COUNT, 3, count))
     for c0, c1, local in _local_blocks(frames, form):
@@ -543,6 +585,14 @@ def skeleton_from_mvn_points(points: Mapping[str, np.ndarray], where: str = "MVN
     return Skeleton(offsets_from_joints(joints), sites, source=f"mvnx:{where}{note}")
 
 
+def _mvn_segment_indices() -> tuple[np.ndarray, tuple[tuple[int, int], ...]]:
+    """MVN_TO_SMPL as indices: each SMPL joint's first MVN segment, and (joint, segment) for the others."""
+    seg_index = {name: i for i, name in enumerate(MVN_SEGMENTS)}
+    primary = np.array([seg_index[MVN_TO_SMPL[name][0][0]] for name in SMPL_JOINTS])
+    extra = tuple((j, seg_index[other]) for j, name in enumerate(SMPL_JOINTS) for other in MVN_TO_SMPL[name][0][1:])
+    return primary, extra
+
+
 def smpl_rotations_from_mvn(orientation: np.ndarray) -> np.ndarray:
     """MVN segment orientations (..., 23, 4) (w, x, y, z; MVN_SEGMENTS order, Z-up world) -> SMPL
     global rotations (..., 24, 3, 3) of the SMPL body frame, by MVN_TO_SMPL.
@@ -556,16 +606,13 @@ def smpl_rotations_from_mvn(orientation: np.ndarray) -> np.ndarray:
     q = np.asarray(orientation, dtype=np.float64)
     if q.shape[-2:] != (len(MVN_SEGMENTS), 4):
         raise UsageError(f"MVN orientations are (..., {len(MVN_SEGMENTS)}, 4), not {q.shape}")
-    seg_index = {name: i for i, name in enumerate(MVN_SEGMENTS)}
-    chosen = []
-    for name in SMPL_JOINTS:
-        segs = MVN_TO_SMPL[name][0]
-        first = q[..., seg_index[segs[0]], :]
-        total = first.copy()
-        for other in segs[1:]:
-            o = q[..., seg_index[other], :]
-            sign = np.where(np.sum(o * first, axis=-1, keepdims=True) < 0, -1.0, 1.0)
-            total = total + sign * o
-        chosen.append(total / np.linalg.norm(total, axis=-1, keepdims=True))
-    r = quat_to_matrix(np.stack(chosen, axis=-2))
+    primary, extra = _mvn_segment_indices()
+    total = q[..., primary, :].copy()
+    first = total.copy()
+    for joint, segment in extra:  # joints driven by more than one segment: a handful
+        o = q[..., segment, :]
+        sign = np.where(np.sum(o * first[..., joint, :], axis=-1, keepdims=True) < 0, -1.0, 1.0)
+        total[..., joint, :] += sign * o
+    total /= np.linalg.norm(total, axis=-1, keepdims=True)
+    r = quat_to_matrix(total)
     return r @ REST_TO_WORLD  # G_j = R_segment M, M maps body-frame axes onto MVN segment axes

@@ -111,7 +111,7 @@ def _rate(time: np.ndarray, what: str) -> float:
     return float(1.0 / np.median(steps))
 
 
-def _transform_body(local: np.ndarray, trans: np.ndarray, offsets: np.ndarray, rotation: np.ndarray,
+def transform_body(local: np.ndarray, trans: np.ndarray, offsets: np.ndarray, rotation: np.ndarray,
                     translation: np.ndarray, in_place: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Move whole bodies rigidly: world rotation (T, 3, 3) or (3, 3), translation (T, 3) or (3,).
     The root's local rotation turns with the world; the pelvis p0 = trans + offsets[0] moves with it.
@@ -285,12 +285,12 @@ def fuse(imu: Motion, fits, options: FuseOptions = FuseOptions(), *, skeleton: S
     if options.segment_offsets:
         # a constant per segment: a few hundred frames spread over the take pin it down
         few = pick[np.linspace(0, pick.size - 1, min(pick.size, OFFSET_FRAMES)).astype(int)]
-        few_local, _ = _transform_body(inertial_local[few], inertial_trans[few], offsets, fit.transform.rotation,
+        few_local, _ = transform_body(inertial_local[few], inertial_trans[few], offsets, fit.transform.rotation,
                                        fit.transform.translation, in_place=True)
         correction, offsets_report = segment_offsets(few_local, kinect_local[few])
         inertial_local = apply_segment_offsets(inertial_local, correction, world=fit.transform.rotation)
         fit = global_fit(inertial_local, inertial_trans)  # the corrected body lines up better
-    local, trans = _transform_body(inertial_local, inertial_trans, offsets, fit.transform.rotation,
+    local, trans = transform_body(inertial_local, inertial_trans, offsets, fit.transform.rotation,
                                    fit.transform.translation, in_place=True)  # the sampled copy is ours
     drift_report = None
     if options.drift and (grid[-1] - grid[0]) > DRIFT_MIN_TAKE_S:
@@ -302,7 +302,7 @@ def fuse(imu: Motion, fits, options: FuseOptions = FuseOptions(), *, skeleton: S
                                base=RigidTransform.identity(), time_constant_s=options.drift_time_constant_s,
                                window_s=DRIFT_WINDOW_S)
         yaw, shift = drift.at(grid)
-        local, trans = _transform_body(local, trans, offsets, yaw_matrix(yaw), shift, in_place=True)
+        local, trans = transform_body(local, trans, offsets, yaw_matrix(yaw), shift, in_place=True)
         drift_report = drift.to_json()
     elif options.drift:
         fallbacks.append("sequence too short for a drift estimate: the global alignment alone is used")

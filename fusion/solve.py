@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from body.contacts import CONTACT_JOINTS, ContactSettings
-from body.skeleton import JOINT_COUNT, fk_component_major
+from body.skeleton import JOINT_COUNT, fk_component_major, tree_levels
 from body.so3 import cross as _cross
 from body.so3 import inv3_sym as _inv3_sym
 from body.so3 import matmul as _matmul
@@ -499,22 +499,7 @@ class _Window:
 HELD_FRAMES_THAT_MATTER = 2  # the acceleration term reaches two frames back; the rotation smoothness, one
 
 
-def _tree_levels(parents: tuple[int, ...]) -> tuple[tuple[slice | np.ndarray, slice | np.ndarray], ...]:
-    """(joints, their parents) per depth of the tree, below the root: slices where the numbers run on."""
-    depth = [0] * len(parents)
-    for j in range(1, len(parents)):
-        depth[j] = depth[parents[j]] + 1
-
-    def index(values: list[int]) -> slice | np.ndarray:
-        contiguous = values == list(range(values[0], values[0] + len(values)))
-        return slice(values[0], values[0] + len(values)) if contiguous else np.array(values)
-
-    return tuple((index([j for j in range(len(parents)) if depth[j] == d]),
-                  index([parents[j] for j in range(len(parents)) if depth[j] == d]))
-                 for d in range(1, max(depth) + 1))
-
-
-_LEVELS = _tree_levels(PARENTS)
+_LEVELS = tree_levels(PARENTS)
 # The lever arms' cross products act on 49 columns: 24 joints' sums from the tree, 24 joints' own, and one
 # passed through unchanged (its "cross matrix" the identity): the translation in jv, the total force in jtv.
 # jv: e = x @ _JV_SPREAD is [sum of the increments above j | j's own | u]; dp = (e x rel) @ _JV_GATHER

@@ -26,7 +26,8 @@ Threads and queues::
 - Session times of one device never go backwards: a correction of the clock fit that would place
   a sample before the previous one places it at the previous one's time instead (the file's
   channels stay in time order, which `inspect --check` verifies).
-- The preview queue (``Recorder.preview``) receives every written sample; it is bounded and drops
+- The preview queue (``Recorder.preview``) receives every written sample and link event (a live view
+  shows a device dropping out); it is bounded and drops
   its oldest entry when a consumer is slow, counting what it dropped: a preview never stalls the
   writer or the devices.
 - A SessionWriteError (disk full, I/O error) ends the recording cleanly: the readers stop, the
@@ -445,6 +446,15 @@ class Recorder:
             out[device_id] = asdict(stats)
         return out
 
+    def drop_counts(self) -> dict[str, dict[str, int]]:
+        """Per device, entries lost so far by where: "queue_full" (the device queue, before the file) and
+        "preview" (the preview queue; the file has them). Safe to call from any thread while recording."""
+        out = {}
+        for device_id, device in self.devices.items():
+            # one dict look-up is atomic under the GIL; iterating a Counter a reader thread grows is not
+            out[device_id] = {"queue_full": int(device.drops.get("queue_full", 0)), "preview": self.preview.dropped.get(device_id, 0)}
+        return out
+
     def recording_stats(self) -> RecordingStats:
         start = self.session_start_ns or time.monotonic_ns()
         end = self._stopped_at_ns or time.monotonic_ns()
@@ -577,6 +587,7 @@ class Recorder:
                 event: LinkEvent = payload
                 writer.write_event(device_id, arrival_s, link_event_json(event))
                 stats.link_events += 1
+                preview(device_id, event)
 
     def _write_periodic(self, now_s: int, *, final: bool) -> None:
         """Drops, gap, duplicate and stale events where the counts grew; clock updates where the

@@ -1,5 +1,7 @@
 """`make demo`: every shipped device stream replayed through its real transport, recorded at once
-into one session, then inspected; then the fusion pipeline on a simulated human-chair capture.
+into one session while the live preview watches it (saved as an .rrd), then inspected, with its
+quality report (HTML); then the fusion pipeline on a simulated human-chair capture, fused, scored
+against its truth and exported as BVH. The last lines name every file written.
 
 The six devices play as they would live: the MVN suit and the SlimeVR tracker send UDP datagrams
 to the recorder's sockets on 127.0.0.1; the MTi, the WitMotion and the BNO08x board stream into
@@ -15,6 +17,7 @@ the fused result with the simulation's ground truth.
 from __future__ import annotations
 
 import json
+import sys
 import tempfile
 import threading
 import time
@@ -65,7 +68,9 @@ def _device_report(info: dict, sent: int | None) -> dict:
             "clock_offset_now_vs_first_ms": info.get("clock_offset_now_vs_first_ms")}
 
 
-def record_demo(streams_dir: Path, out: Path) -> dict:
+def record_demo(streams_dir: Path, out: Path, *, preview_rrd: Path | None = None) -> dict:
+    """Record the shipped streams, replayed, into ``out``; with ``preview_rrd`` the live preview watches
+    the recording (as `record --preview --save`) and its view is saved there."""
     streams_dir = Path(streams_dir)
     links = Path(tempfile.mkdtemp(prefix="couch-demo-"))
     specs, senders, ptys, expected = [], [], [], {}
@@ -86,10 +91,17 @@ def record_demo(streams_dir: Path, out: Path) -> dict:
             specs.append(f"{spec.kind}@hidreplay://{path.resolve()}#{spec.kind}")
     result: dict = {}
     stop = threading.Event()
+    preview = hooks = None
+    if preview_rrd is not None:
+        from jobs.preview import PreviewOptions, PreviewRun, attach_to_recorder
+
+        preview = PreviewRun(PreviewOptions(save=preview_rrd), application="couch-mocap demo")
+        hooks = attach_to_recorder(preview)
 
     def record() -> None:
         result["summary"] = record_session(specs, out, duration_s=DURATION_S + RECORD_MARGIN_S,
-                                           subject="demo", meta={"source": "data/streams"}, stop=stop)
+                                           subject="demo", meta={"source": "data/streams"}, stop=stop,
+                                           on_start=hooks[0] if hooks else None, on_end=hooks[1] if hooks else None)
 
     recorder = threading.Thread(target=record, name="demo-recorder")
     recorder.start()
@@ -108,11 +120,16 @@ def record_demo(streams_dir: Path, out: Path) -> dict:
         stop.set()
         for pty in ptys:
             pty.close()
+        if preview is not None:
+            preview.close()
     summary = result["summary"]
     devices = {name: _device_report(info, expected.get(name)) for name, info in summary["devices"].items()}
-    return {"session": str(out), "duration_s": summary["duration_s"], "devices": devices,
-            "all_samples_recorded": all(d["sent"] == d["recorded"] for d in devices.values()),
-            "recovered": summary["recovered"], "problems": summary["problems"]}
+    report = {"session": str(out), "duration_s": summary["duration_s"], "devices": devices,
+              "all_samples_recorded": all(d["sent"] == d["recorded"] for d in devices.values()),
+              "recovered": summary["recovered"], "problems": summary["problems"]}
+    if preview is not None:
+        report["preview"] = preview.summary()
+    return report
 
 
 FUSE_DEMO_S = 30.0  # seconds of simulated capture
@@ -157,8 +174,25 @@ def fuse_demo(folder: Path) -> dict:
 
 
 def run(args) -> int:
+    from jobs.convert import convert_file
+    from jobs.session_report import write_session_report
+
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    report = {"recording": record_demo(args.streams, args.out)}
+    rrd = args.out.with_suffix(".rrd")
+    html = args.out.with_suffix(".html")
+    report = {"recording": record_demo(args.streams, args.out, preview_rrd=rrd)}
+    quality = write_session_report(args.out, html)
+    report["session_report"] = {"html": str(html), "findings": quality.get("findings")}
     report["fusion"] = fuse_demo(args.out.parent / "demo-fusion")
+    fused = Path(report["fusion"]["fused"])
+    bvh = fused.with_suffix(".bvh")
+    convert_file(fused, bvh)
+    report["files"] = {"session": str(args.out), "preview": str(rrd), "session_report": str(html),
+                       "fused": str(fused), "fuse_report": report["fusion"]["report"],
+                       "fuse_plots": report["fusion"]["plots"], "exported_bvh": str(bvh)}
     print(json.dumps(report, indent=2))
+    print("\nfiles written:", file=sys.stderr)
+    for name, path in report["files"].items():
+        print(f"  {name}: {path}", file=sys.stderr)
+    print(f"open the preview with: rerun {rrd}", file=sys.stderr)
     return 0 if report["recording"]["all_samples_recorded"] else 1

@@ -14,10 +14,10 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Callable, Iterator, Mapping, Sequence
 
 from core.errors import SessionWriteError, UsageError
 from core.version import tool_version
@@ -49,7 +49,7 @@ def session_metadata(specs, *, subject: str | None, meta: Mapping[str, str],
     import json
 
     records = {
-        "session": {"tool": f"couch-mocap {tool_version()}", "started_utc": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
+        "session": {"tool": f"couch-mocap {tool_version()}", "started_utc": datetime.now(UTC).isoformat(timespec="milliseconds"),
                     "host": platform.node(), "subject": subject or "",
                     "devices": json.dumps([spec.device_id for spec in specs])},
         "subject": {"name": subject or "", **{f"{k}_m": json.dumps(v) for k, v in body.items()}},
@@ -68,8 +68,12 @@ FLUSH_INTERVAL_S = 0.25  # half the 0.5 s loss bound the module docstring promis
 def record_session(spec_texts: Sequence[str], out: Path, *, duration_s: float | None = None,
                    subject: str | None = None, meta: Mapping[str, str] | None = None,
                    body: Mapping[str, float] | None = None, chair: str | None = None, on_status: Callable[[str], None] | None = None,
-                   stop: threading.Event | None = None) -> dict:
-    """Record until ``duration_s`` passes or ``stop`` is set; returns inspect's summary of the file."""
+                   stop: threading.Event | None = None, on_start: Callable[[Recorder], None] | None = None,
+                   on_end: Callable[[], None] | None = None) -> dict:
+    """Record until ``duration_s`` passes or ``stop`` is set; returns inspect's summary of the file.
+
+    on_start(recorder) is called before the recording starts (the preview attaches to its preview
+    queue there), on_end() once the devices have stopped, before the file is summarised."""
     specs = parse_device_specs(spec_texts)
     stop = stop or threading.Event()
     writer = SessionWriter(out, flush_interval_s=FLUSH_INTERVAL_S)
@@ -78,12 +82,17 @@ def record_session(spec_texts: Sequence[str], out: Path, *, duration_s: float | 
     recorder = Recorder(specs, writer)
     failure = None
     started = time.monotonic()
+    if on_start is not None:
+        on_start(recorder)
     with stop_on_signals(stop):
         try:
             stats = recorder.run(duration_s, stop, on_status=on_status)
             failure = getattr(stats, "failure", None)
         except SessionWriteError as error:
             failure = str(error)
+        finally:
+            if on_end is not None:
+                on_end()
     report = summarize(open_session(out))
     report["wall_s"] = round(time.monotonic() - started, 3)
     if failure:
@@ -95,8 +104,24 @@ def run(args) -> int:
     if args.duration is not None and args.duration <= 0:
         raise UsageError("--duration must be positive")
     body = key_floats(args.body, "--body", "a number in metres")
-    report = record_session(args.spec, args.out, duration_s=args.duration, subject=args.subject,
-                            meta=key_values(args.meta, "--meta"), body=body, chair=args.chair,
-                            on_status=lambda line: print(line, file=sys.stderr, flush=True))
+    preview = hooks = None
+    if getattr(args, "preview", False):
+        from jobs.preview import PreviewOptions, PreviewRun, attach_to_recorder
+
+        if "height" in body and getattr(args, "height", None) is None:
+            args.height = body["height"]
+        preview = PreviewRun(PreviewOptions.from_args(args))
+        print(json.dumps(preview.describe()), file=sys.stderr, flush=True)
+        hooks = attach_to_recorder(preview)
+    try:
+        report = record_session(args.spec, args.out, duration_s=args.duration, subject=args.subject,
+                                meta=key_values(args.meta, "--meta"), body=body, chair=args.chair,
+                                on_status=lambda line: print(line, file=sys.stderr, flush=True),
+                                on_start=hooks[0] if hooks else None, on_end=hooks[1] if hooks else None)
+    finally:
+        if preview is not None:
+            preview.close()
+    if preview is not None:
+        report["preview"] = preview.summary()
     print(json.dumps(report, indent=2))
     return 1 if report.get("failure") else 0

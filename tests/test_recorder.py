@@ -296,7 +296,8 @@ def test_a_slow_preview_consumer_loses_preview_samples_only():
     stats = recorder.stop()
     assert len(writer.samples) == len(datagrams)  # nobody read the preview: the file lost nothing
     assert len(recorder.preview) == 8
-    assert stats.devices["suit"]["preview_drops"] == len(datagrams) - 8
+    # the preview queue holds samples and link events (the "connected" one came first)
+    assert stats.devices["suit"]["preview_drops"] == len(datagrams) + stats.devices["suit"]["link_events"] - 8
 
 
 def test_a_full_disk_stops_the_recording_cleanly_with_the_writers_message():

@@ -355,3 +355,24 @@ def test_posed_vertices_of_a_model_whose_vertices_are_its_joints_land_on_fk(tmp_
     assert np.abs(posed_vertices(path, poses, trans, betas) - vertices).max() > 1e-3
     with pytest.raises(UsageError, match="trans"):
         posed_vertices(path, poses, trans[:3], betas)
+
+
+@pytest.mark.parametrize("form", ["axis_angle", "matrix", "quaternion"])
+def test_fk_of_a_few_frames_level_by_level_equals_the_batched_kernel(form):
+    """forward_kinematics takes another path up to SMALL_FK_FRAMES frames: the same numbers."""
+    from body.skeleton import SMALL_FK_FRAMES, pose_to_matrices, skeleton_from_height
+    from core.rotations import matrix_to_quat
+
+    rng = np.random.default_rng(3)
+    skeleton = skeleton_from_height(1.7)
+    pose = rng.normal(0, 0.4, (SMALL_FK_FRAMES + 5, 72))
+    trans = rng.normal(0, 1, (SMALL_FK_FRAMES + 5, 3))
+    given = {"axis_angle": pose, "matrix": pose_to_matrices(pose), "quaternion": matrix_to_quat(pose_to_matrices(pose))}[form]
+    batched = forward_kinematics(skeleton, given, trans)  # over SMALL_FK_FRAMES: the kernel
+    for k in (0, 7):
+        one = forward_kinematics(skeleton, given[k], trans[k])
+        np.testing.assert_allclose(one.positions, batched.positions[k], atol=1e-12)
+        np.testing.assert_allclose(one.rotations, batched.rotations[k], atol=1e-12)
+    few = forward_kinematics(skeleton, given[:SMALL_FK_FRAMES], trans[:SMALL_FK_FRAMES])
+    np.testing.assert_allclose(few.positions, batched.positions[:SMALL_FK_FRAMES], atol=1e-12)
+    assert forward_kinematics(skeleton, given[:3]).positions.shape == (3, 24, 3)
