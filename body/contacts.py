@@ -158,6 +158,48 @@ def detect_contacts(points: np.ndarray, time_s: np.ndarray, settings: ContactSet
     return ContactResult(contacts, height, speed, entering, leaving, reference, floor_height_m is None, settings)
 
 
+class OnlineContactDetector:
+    """detect_contacts one frame at a time, causal, for a live view: the same thresholds, with each
+    point's floor reference the settings.floor_percentile height over the last ``floor_window_s`` and the
+    horizontal speed measured backwards over settings.speed_window_s (offline it is centred), so a
+    contact is flagged half a speed window later than offline. Frames must come in time order; a
+    non-finite point keeps its previous state."""
+
+    def __init__(self, settings: ContactSettings = ContactSettings(), *, floor_window_s: float = 5.0):
+        if not floor_window_s > 0:
+            raise UsageError(f"floor_window_s must be positive, not {floor_window_s}")
+        self.settings, self.floor_window_s = settings, float(floor_window_s)
+        self._times: list[float] = []
+        self._points: list[np.ndarray] = []
+        self.state = np.zeros(len(FOOT_CONTACTS), bool)
+
+    def update(self, time_s: float, points: np.ndarray) -> np.ndarray:
+        """(4, 3) foot points (FOOT_CONTACTS order) at ``time_s`` -> the (4,) contact state after it."""
+        points = np.asarray(points, dtype=np.float64)
+        if points.shape != (len(FOOT_CONTACTS), 3):
+            raise UsageError(f"foot points must be (4, 3), not {points.shape}")
+        if self._times and time_s <= self._times[-1]:
+            return self.state.copy()
+        self._times.append(float(time_s))
+        self._points.append(points)
+        while self._times[0] < time_s - self.floor_window_s:
+            self._times.pop(0)
+            self._points.pop(0)
+        history = np.stack(self._points)
+        finite = np.isfinite(points).all(axis=1)
+        z = history[..., 2]
+        reference = np.array([np.percentile(z[np.isfinite(z[:, k]), k], self.settings.floor_percentile)
+                              if finite[k] else np.nan for k in range(len(FOOT_CONTACTS))])
+        height = points[:, 2] - reference
+        back = next((i for i, t in enumerate(self._times) if t >= time_s - self.settings.speed_window_s), len(self._times) - 1)
+        dt = time_s - self._times[back]
+        speed = (np.linalg.norm(points[:, :2] - history[back, :, :2], axis=-1) / dt) if dt > 0 else np.zeros(len(FOOT_CONTACTS))
+        entering = finite & (height < self.settings.on_height_m) & (speed < self.settings.on_speed_m_s)
+        leaving = finite & ((height > self.settings.off_height_m) | (speed > self.settings.off_speed_m_s))
+        self.state = np.where(entering, True, np.where(leaving, False, self.state))
+        return self.state.copy()
+
+
 def contact_points(joints: np.ndarray) -> np.ndarray:
     """(T, 24, 3) SMPL joint positions -> (T, 4, 3) heel (ankle) and toe (foot joint) points."""
     return np.asarray(joints)[:, list(CONTACT_JOINTS)]

@@ -28,12 +28,12 @@ import heapq
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
-from body.contacts import contact_points
+from body.contacts import OnlineContactDetector, contact_points
 from body.skeleton import Skeleton, forward_kinematics, local_from_global, pose_to_matrices, smpl_rotations_from_mvn
 from core.conventions import MVN_SEGMENTS, NS_PER_S, SMPL_JOINTS
 from core.errors import InputError, UsageError
@@ -308,6 +308,9 @@ class LivePreview:
         self.body_device: str | None = None
         self.body: BodyFrame | None = None
         self._pending: Sample | None = None  # the newest body sample, not yet retargeted
+        self.contact_detector = OnlineContactDetector()
+        self._flags: list[AlgorithmFlag] = []
+        self._flags_said_detection = False
         self.kinect_joints: np.ndarray | None = None
         self.chair_points: np.ndarray | None = None
         self.next_tick_s: float | None = None
@@ -340,16 +343,27 @@ class LivePreview:
             if segment_rows(sample.sensors) is not None:
                 self.body_device, self._pending = device_id, sample
             return
-        frame = mvn_body_frame(sample, self.skeleton)
+        frame = self._with_contacts(mvn_body_frame(sample, self.skeleton))
         if frame is None:
             return
         self.body_device, self.body, self._pending = device_id, frame, None
         self.counts.body_frames += 1
         self.counts.fused_frames += len(self.fusion.add_body(frame))
 
+    def _with_contacts(self, frame: BodyFrame | None) -> BodyFrame | None:
+        """The device's toe/heel flags, or where it sends none, the online detector's (flagged once)."""
+        if frame is None or frame.contacts is not None:
+            return frame
+        if not self._flags_said_detection:
+            self._flags.append(AlgorithmFlag("contacts_detected", "info",
+                                             "the body stream sends no toe/heel flags: contacts are detected from "
+                                             "the foot heights and speeds (body.contacts.OnlineContactDetector)"))
+            self._flags_said_detection = True
+        return replace(frame, contacts=self.contact_detector.update(frame.time_s, contact_points(frame.joints[None])[0]))
+
     def _newest_body(self) -> BodyFrame | None:
         if self._pending is not None:
-            frame = mvn_body_frame(self._pending, self.skeleton)
+            frame = self._with_contacts(mvn_body_frame(self._pending, self.skeleton))
             self._pending = None
             if frame is not None:
                 self.body = frame
@@ -406,8 +420,10 @@ class LivePreview:
         for flag in self.monitor.flags(now_ns):
             view.flag(t, flag)
         if self.fusion is not None:
-            for flag in self.fusion.flags():
-                view.flag(t, flag)
+            self._flags.extend(self.fusion.flags())
+        for flag in self._flags:
+            view.flag(t, flag)
+        self._flags.clear()
         self.counts.ticks += 1
         view.preview_stats(t, self.counts.ticks, self.counts.dropped_upstream)
         self.counts.busy_s += time.perf_counter() - began

@@ -224,3 +224,55 @@ def test_upper_body_take_constant_contacts_are_unknown_not_contact(real_data):
     assert take.file.subject.configuration == "UpperBody"
     assert np.all(take.arrays["foot_contacts"] == 1)  # what MVN writes without leg trackers
     assert contacts_from_mvnx(take) is None
+
+
+def stepping_feet(seconds: float = 6.0, rate: float = 60.0):
+    """Four foot points stepping in turn: 0.6 s planted on the floor, 0.4 s of swing 5 cm up at 1.5 m/s."""
+    t = np.arange(int(seconds * rate)) / rate
+    points = np.zeros((t.size, 4, 3))
+    truth = np.zeros((t.size, 4), bool)
+    for k in range(4):
+        phase = (t + 0.5 * (k // 2)) % 1.0  # the left and the right foot half a cycle apart
+        swing = phase >= 0.6
+        progress = np.floor(t + 0.5 * (k // 2)) * 0.6 + np.where(swing, (phase - 0.6) / 0.4 * 0.6, 0.0)
+        points[:, k, 0] = progress
+        points[:, k, 1] = 0.1 * (k // 2)
+        points[:, k, 2] = 0.08 * (k % 2 == 0) + np.where(swing, 0.05 * np.sin(np.pi * (phase - 0.6) / 0.4), 0.0)
+        truth[:, k] = ~swing
+    return t, points, truth
+
+
+def test_the_online_contact_detector_agrees_with_the_offline_one_half_a_speed_window_late():
+    from body.contacts import ContactSettings, OnlineContactDetector
+
+    t, points, truth = stepping_feet()
+    offline = detect_contacts(points, t).contacts
+    detector = OnlineContactDetector()
+    online = np.array([detector.update(time, p) for time, p in zip(t, points)])
+    settle = t > 1.5  # the floor reference needs a few steps
+    # two changes a second per point, each a few frames late: about 10% of frames differ, no more
+    assert (online[settle] == offline[settle]).mean() > 0.85
+    assert (online[settle] == truth[settle]).mean() > 0.85
+    # each change comes at most half a speed window plus a frame after the offline one
+    lag = ContactSettings().speed_window_s / 2 + 1 / 60
+    for k in range(4):
+        on_off = np.flatnonzero(np.diff(offline[settle, k].astype(int)) != 0)
+        on_on = np.flatnonzero(np.diff(online[settle, k].astype(int)) != 0)
+        for change in on_off:
+            later = on_on[on_on >= change - 1]
+            assert later.size and (later[0] - change) / 60 <= lag + 1e-9
+
+
+def test_the_online_contact_detector_refuses_bad_shapes_and_keeps_state_on_a_nan_point():
+    from body.contacts import OnlineContactDetector
+
+    detector = OnlineContactDetector()
+    with pytest.raises(UsageError, match=r"\(4, 3\)"):
+        detector.update(0.0, np.zeros((3, 3)))
+    t, points, _ = stepping_feet(2.0)
+    for time, p in zip(t, points):
+        state = detector.update(time, p)
+    broken = points[-1].copy()
+    broken[0] = np.nan
+    after = detector.update(t[-1] + 1 / 60, broken)
+    assert after[0] == state[0]

@@ -101,3 +101,31 @@ def test_a_session_previewed_with_fits_over_udp_shows_the_fused_body_and_the_fit
     assert summary["fits"] > 50 and summary["fused_frames"] > 50
     entities = read_recording(rrd)
     assert BODIES["fused"] in entities and BODIES["kinect"] in entities
+
+
+def test_record_with_the_preview_keeps_every_sample_and_saves_the_view_with_the_chair(tmp_path, capsys):
+    from ingest.chairs import save_chair_triangles
+    from preview.view import CHAIR
+    from sim.chairs import ChairParameters, chair_mesh
+    from tests.test_recorder import MVN_RATE_HZ, mvn_frames, send_paced
+
+    chair = tmp_path / "chair.ply"
+    save_chair_triangles(*chair_mesh(ChairParameters()), chair)
+    port = free_udp_port()
+    out, rrd = tmp_path / "live.mcap", tmp_path / "live.rrd"
+    result = {}
+    job = threading.Thread(target=lambda: result.update(code=cli.main(
+        ["record", f"xsens-mvn@udp://127.0.0.1:{port}#suit", "--out", str(out), "--duration", "3",
+         "--preview", "--save", str(rrd), "--chair", str(chair)])))
+    job.start()
+    time.sleep(1.0)  # the recorder's socket is open
+    datagrams = mvn_frames(1.0)
+    send_paced(datagrams, port, MVN_RATE_HZ, time.monotonic_ns())
+    job.join(30)
+    assert result.get("code") == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["devices"]["suit"]["samples"] == len(datagrams)  # the preview cost the recording nothing
+    assert report["preview"]["refreshes"] > 30
+    entities = read_recording(rrd)
+    assert CHAIR in entities and BODIES["inertial"] in entities and SKELETON in entities
+    assert device_path("link", "suit") in entities
