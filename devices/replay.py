@@ -324,9 +324,16 @@ class PtyReplay:
                         due = None
                     else:
                         due = self._time_base + self.schedule[self.position][0]
-                        if due <= time.monotonic():
-                            pending = self.schedule[self.position][1]
-                            self.position += 1
+                        now = time.monotonic()
+                        if due <= now:
+                            # everything due goes in one write: a player that fell behind (its thread
+                            # waited for the GIL) catches up instead of staying late by a chunk per wake-up
+                            parts = []
+                            while (self.position < len(self.schedule)
+                                   and self._time_base + self.schedule[self.position][0] <= now):
+                                parts.append(self.schedule[self.position][1])
+                                self.position += 1
+                            pending = b"".join(parts)
                             due = None
                 master = self._master
             if pending and master >= 0:
