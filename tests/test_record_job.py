@@ -174,12 +174,13 @@ def test_a_recorded_session_replays_into_a_new_recording_with_its_timing(tmp_pat
     assert lag_after == pytest.approx(lag_before, abs=0.05)
 
 
-def test_the_demo_records_every_shipped_device_through_its_transport(tmp_path):
+def test_the_demo_records_every_shipped_device_through_its_transport_while_the_preview_watches(tmp_path):
     from jobs.demo import record_demo
 
-    report = record_demo(STREAMS, tmp_path / "demo.mcap")
+    report = record_demo(STREAMS, tmp_path / "demo.mcap", preview_rrd=tmp_path / "demo.rrd")
     assert set(report["devices"]) == set(KINDS)
-    assert report["all_samples_recorded"], report["devices"]
+    assert report["all_samples_recorded"], report["devices"]  # the preview in the same process cost nothing
+    assert report["preview"]["refreshes"] > 100 and (tmp_path / "demo.rrd").stat().st_size > 0
     assert report["problems"] == []
     devices = report["devices"]
     assert all(d["duplicates"] == d["stale"] == 0 for d in devices.values())
