@@ -91,10 +91,9 @@ class PreviewRun:
     """The view, the monitor and the live state of one preview; close() flushes and ends the view."""
 
     def __init__(self, options: PreviewOptions, *, application: str = "couch-mocap preview"):
+        from preview.live import LivePreview, PreviewSettings
         from preview.monitor import DeviceMonitor
         from preview.view import PreviewView, choose_target
-
-        from preview.live import LivePreview, PreviewSettings
 
         self.options = options
         self.target = choose_target(options.save, options.web)
@@ -131,6 +130,18 @@ class PreviewRun:
         if self.fits is not None and hasattr(self.fits, "close"):
             self.fits.close()
         self.view.close()
+
+    def hold_web_view(self, wait=None) -> None:
+        """A web view dies with this process: when a person is at the terminal, keep serving it after the
+        source ended, until Ctrl-C (``wait`` blocks until then; a test passes its own)."""
+        url = getattr(self.view, "url", None)
+        if not url or not sys.stdin.isatty():
+            return
+        print(f"the source ended; the view stays at {url} until Ctrl-C", file=sys.stderr, flush=True)
+        try:
+            (wait or threading.Event().wait)()
+        except KeyboardInterrupt:
+            pass
 
 
 def attach_to_recorder(run: PreviewRun):
@@ -172,6 +183,8 @@ def preview_session(path: Path, options: PreviewOptions, speed: float) -> dict:
         run.monitor.expect(device_id, info.kind, kind_nominal_hz(info.kind, info.options))
     try:
         play(session_items(session), run.live, speed=speed)
+        run.view.flush()
+        run.hold_web_view()
     finally:
         run.close()
     return run.summary()
@@ -200,6 +213,8 @@ def run(args) -> int:
         report = record_session(args.source, out, duration_s=args.duration,
                                 on_status=lambda line: print(line, file=sys.stderr, flush=True),
                                 on_start=start, on_end=stop)
+        preview.view.flush()
+        preview.hold_web_view()
     finally:
         stop()
         preview.close()
