@@ -55,7 +55,9 @@ class PreviewSettings:
     lag_s: the fixed-lag smoother's lag. offset_s: kinect time = session time + offset_s (fits sent
     with session times: 0). kinect_max_gap_s: fits further apart than this are not interpolated across,
     and a fit further than this from a frame is not used. fit_wait_s: how long (inertial time) a frame
-    waits for the fit after it, which a live fitter delivers late.
+    waits for the fit after it, which a live fitter delivers late. sync_window_s / sync_every_s: the
+    clock check (fusion.sync over the last sync_window_s of both, every sync_every_s) that says whether
+    the fits' clock agrees with offset_s.
     align_min_s / align_window_s / realign_every_s: the rigid placement of the inertial body in the
     scene needs align_min_s of paired frames, is fitted over the last align_window_s and refitted every
     realign_every_s. height_m: the subject's standing height (the retargeting skeleton)."""
@@ -67,13 +69,16 @@ class PreviewSettings:
     offset_s: float = 0.0
     kinect_max_gap_s: float = 0.1
     fit_wait_s: float = 0.1
+    sync_window_s: float = 10.0
+    sync_every_s: float = 30.0
     align_min_s: float = 1.0
     align_window_s: float = 10.0
     realign_every_s: float = 2.0
     height_m: float = 1.75
 
     def __post_init__(self) -> None:
-        for name in ("refresh_hz", "panel_hz", "fuse_hz", "lag_s", "kinect_max_gap_s", "fit_wait_s", "align_min_s", "align_window_s",
+        for name in ("refresh_hz", "panel_hz", "fuse_hz", "lag_s", "kinect_max_gap_s", "fit_wait_s", "sync_window_s",
+                     "sync_every_s", "align_min_s", "align_window_s",
                      "realign_every_s", "height_m"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
@@ -156,6 +161,10 @@ class LiveFusion:
         self.times: list[float] = []  # session time of each pushed frame, by smoother index
         self.next_time: float | None = None
         self.waiting: deque = deque()  # inertial frames taken, waiting for the fit after them
+        self.sync_body: deque = deque()  # (session time, local, joints) of the frames taken, for the clock check
+        self.sync_fits: deque = deque()  # (kinect time, local, joints) of the fits
+        self.synced_at: float | None = None
+        self.sync = None  # the last fusion.sync.TimeSync
         self.rejected_fits = 0
         self.newest: FusedFrame | None = None
         self._flags: list[AlgorithmFlag] = []
@@ -174,6 +183,9 @@ class LiveFusion:
         local = pose_to_matrices(poses[:72])
         joints = forward_kinematics(self.skeleton, local[None], trans[None]).positions[0]
         self.fits.append((t, local, trans, np.array(joints)))
+        self.sync_fits.append((float(time_s), local, np.array(joints)))
+        while self.sync_fits and self.sync_fits[0][0] < float(time_s) - self.settings.sync_window_s:
+            self.sync_fits.popleft()
         # fits older than the frames still to come are no longer needed
         while len(self.fits) > 2 and self.fits[1][0] < (self.next_time or -np.inf) - self.dt - self.settings.fit_wait_s \
                 - self.settings.kinect_max_gap_s:
@@ -207,6 +219,10 @@ class LiveFusion:
             return []
         self.next_time = frame.time_s + self.dt if self.next_time is None else max(self.next_time + self.dt, frame.time_s)
         self.waiting.append(frame)
+        self.sync_body.append((frame.time_s, frame.local, frame.joints))
+        while self.sync_body and self.sync_body[0][0] < frame.time_s - self.settings.sync_window_s:
+            self.sync_body.popleft()
+        self._check_sync(frame.time_s)
         out: list[FusedFrame] = []
         newest_fit = self.fits[-1][0] if self.fits else -np.inf
         while self.waiting and (self.waiting[0].time_s <= newest_fit + 1e-9 or
@@ -230,6 +246,46 @@ class LiveFusion:
                 self._waiting_said = True
             return []
         return self._push(frame, fit)
+
+    def _check_sync(self, now: float) -> None:
+        """Every sync_every_s, once sync_window_s of both are buffered: the offset of the fits' clock found
+        by cross-correlation (fusion.sync, as `fuse` runs it) against the given offset_s, as a flag: a
+        warning when it is sure and more than 10 ms away, else its confidence."""
+        from fusion.sync import CONFIDENCE_THRESHOLD, estimate_time_sync
+
+        s = self.settings
+        if self.synced_at is not None and now - self.synced_at < s.sync_every_s:
+            return
+        if len(self.sync_body) < 3 or len(self.sync_fits) < 3 or \
+                self.sync_body[-1][0] - self.sync_body[0][0] < 0.9 * s.sync_window_s or \
+                self.sync_fits[-1][0] - self.sync_fits[0][0] < 0.9 * s.sync_window_s:
+            return
+        self.synced_at = now
+        body_t = np.array([b[0] for b in self.sync_body])
+        fit_t = np.array([f[0] for f in self.sync_fits])
+        try:
+            sync = estimate_time_sync(body_t, np.stack([b[1] for b in self.sync_body]), fit_t,
+                                      np.stack([f[1] for f in self.sync_fits]), np.ones(fit_t.size, bool),
+                                      imu_joints=np.stack([b[2] for b in self.sync_body]),
+                                      fit_joints=np.stack([f[2] for f in self.sync_fits]),
+                                      max_offset_s=2.0, fit_drift=False, initial_offset_s=s.offset_s)
+        except (InputError, UsageError) as error:
+            self._flags.append(AlgorithmFlag("sync_confidence", "info", f"clock check not possible: {error}"))
+            return
+        self.sync = sync
+        off_ms = (sync.offset_s - s.offset_s) * 1000.0
+        if sync.confidence >= CONFIDENCE_THRESHOLD and abs(off_ms) > 10.0:
+            self._flags.append(AlgorithmFlag(
+                "sync_confidence", "warning",
+                f"the fits' clock is {off_ms:+.0f} ms off the given offset (confidence {sync.confidence:.2f}): "
+                f"restart with --fits-offset {sync.offset_s:.3f}", value=sync.confidence))
+        else:
+            sure = "sure" if sync.confidence >= CONFIDENCE_THRESHOLD else "not sure"
+            self._flags.append(AlgorithmFlag(
+                "sync_confidence", "info",
+                f"clock check over {s.sync_window_s:g} s: fits {off_ms:+.0f} ms from the given offset, confidence "
+                f"{sync.confidence:.2f} ({sure}; at or above {CONFIDENCE_THRESHOLD:.2f} the benchmark's offsets were "
+                "within 10 ms)", value=sync.confidence))
 
     def _realign(self, now: float) -> None:
         if len(self.pairs) < 3 or self.pairs[-1][0] - self.pairs[0][0] < self.settings.align_min_s:

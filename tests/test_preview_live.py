@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from body.skeleton import forward_kinematics, skeleton_from_height
+from body.skeleton import forward_kinematics, pose_to_matrices, skeleton_from_height
 from body.so3 import matrices_to_axis_angle
 from core.conventions import MVN_SEGMENTS, NS_PER_S
 from core.errors import UsageError
@@ -15,8 +15,8 @@ from core.samples import Sample
 from devices.decoding import decode_capture
 from devices.registry import KINDS
 from fusion.align import yaw_matrix
+from fusion.sync import CONFIDENCE_THRESHOLD
 from preview.live import LiveFusion, LivePreview, PreviewSettings, mvn_body_frame, play
-from body.skeleton import pose_to_matrices
 
 ROOT = Path(__file__).resolve().parent.parent
 MVN_STREAM = ROOT / "data" / "streams" / "xsens-mvn.pcap"
@@ -234,3 +234,24 @@ def test_the_recorder_loses_nothing_while_the_preview_is_starved_and_the_preview
     assert monitor.observed + preview_drops + len(recorder.preview) == len(datagrams)
     shown = [c[1][2] for c in view.named("preview_stats")]
     assert shown and shown[-1] > 0  # the view shows that it dropped
+
+
+def test_the_clock_check_warns_when_the_fits_clock_is_off_the_given_offset():
+    """Fits stamped 0.25 s late with no --fits-offset: the check finds the 250 ms and says to restart."""
+    frames = [mvn_body_frame(s, SKELETON) for s in mvn_samples()]
+    late = [(t + 0.25, p, tr) for t, p, tr in fits_of(frames, ROTATION, SHIFT, noise_m=0.005)]
+    settings = PreviewSettings(fuse_hz=60.0, align_min_s=0.5, sync_window_s=3.0)
+    fusion, _ = live_fused(frames, late, settings)
+    flags = [f for f in fusion.flags() if f.name == "sync_confidence"]
+    assert flags, "no clock check ran"
+    assert fusion.sync is not None and abs(fusion.sync.offset_s - 0.25) < 0.01
+    assert fusion.sync.confidence >= CONFIDENCE_THRESHOLD
+    assert flags[0].level == "warning" and "--fits-offset 0.2" in flags[0].text
+
+
+def test_the_clock_check_is_quiet_information_when_the_fits_clock_agrees():
+    frames = [mvn_body_frame(s, SKELETON) for s in mvn_samples()]
+    settings = PreviewSettings(fuse_hz=60.0, align_min_s=0.5, sync_window_s=3.0)
+    fusion, _ = live_fused(frames, fits_of(frames, ROTATION, SHIFT, noise_m=0.005), settings)
+    flags = [f for f in fusion.flags() if f.name == "sync_confidence"]
+    assert flags and flags[0].level == "info" and abs(fusion.sync.offset_s) < 0.01
