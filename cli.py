@@ -79,6 +79,11 @@ EXAMPLES = {
     "fill": "python cli.py fill take.npz --from 12.4 --to 14.1 --out out/take-filled.npz\n"
             "  python cli.py fill take.npz --invalid --chair chair.ply --chair-pose pose.json --out out/take-filled.npz",
     "demo": "python cli.py demo\n  python cli.py demo --out /tmp/demo.mcap",
+    "batch": "python cli.py batch convert --in takes/ --out out/bvh --to bvh --rig smpl\n"
+             "  python cli.py batch fuse --in captures/ --out out/fused --workers 4\n"
+             "  python cli.py batch fuse --in captures.txt --out out/fused --engine ray --address 10.0.0.5:6379\n"
+             "  python cli.py batch dataset-build --in out/couch-layout --out out/features\n"
+             "  python cli.py batch synth-eval --in out/couch-layout --out out/eval --seconds 20",
 }
 
 
@@ -368,6 +373,67 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=float, metavar="S", help="seconds per attempt at 30 fps (default 20)")
     p.add_argument("--seed", type=int, default=0, help="the requests' seed (default 0)")
 
+    p = job("batch", "Run convert, fuse, dataset-build (features per sequence) or synth-eval (table 3 per sequence) "
+                     "on every input of a folder or list, one task per input, on a process pool or a Ray cluster; "
+                     "outputs written atomically and skipped when up to date (OUT/batch_manifest.json), a summary "
+                     "in OUT/batch_summary.json.")
+    batch_jobs = p.add_subparsers(dest="batch_job", metavar="JOB", required=True)
+
+    def batch_job(name: str, help_text: str) -> argparse.ArgumentParser:
+        examples = [line.strip() for line in EXAMPLES["batch"].splitlines() if f"batch {name} " in line]
+        q = batch_jobs.add_parser(name, help=help_text, description=help_text, formatter_class=_formatter,
+                                  epilog="example:\n  " + "\n  ".join(examples))
+        q.add_argument("--in", dest="in_", required=True, type=Path, metavar="DIR|LIST.txt",
+                       help="a folder (its inputs, sorted) or a file listing one input per line (# comments)")
+        q.add_argument("--out", required=True, type=Path, metavar="DIR", help="the folder the outputs go to")
+        q.add_argument("--engine", choices=("local", "ray"), default="local",
+                       help="local: a process pool (default); ray: Ray, a local cluster or --address's (pip install ray)")
+        q.add_argument("--address", metavar="HOST:PORT", help="with --engine ray: an existing cluster's head node")
+        q.add_argument("--workers", type=int, metavar="N", help="tasks at once (default: the CPU count)")
+        q.add_argument("--retries", type=int, default=1, metavar="K",
+                       help="runs again a task that failed or whose worker died, K more times (default 1)")
+        return q
+
+    q = batch_job("convert", "Convert every file `convert` reads (.mcap, .mvnx, .bvh, .npz, .asset, MT Manager .txt) "
+                             "to OUT/<name>.<to>, as `convert IN OUT` does.")
+    q.add_argument("--to", required=True, choices=("bvh", "npz", "csv"), help="the output format")
+    q.add_argument("--rig", metavar="smpl|mvn|FILE.bvh", help="as for convert")
+    q.add_argument("--skeleton", metavar="height:1.75|mvnx|smpl:PATH", help="as for convert")
+    q.add_argument("--fps", type=float, metavar="N", help="as for convert")
+    q.add_argument("--map", metavar="PRESET|FILE.json", help="as for convert")
+    q.add_argument("--euler-order", default="ZXY", metavar="ORDER", help="as for convert (default ZXY)")
+    q.add_argument("--unit", metavar="cm|m|cmu|SCALE", help="as for convert")
+    q.add_argument("--height", type=float, metavar="METRES", help="as for convert")
+    q.add_argument("--first-frame", choices=("auto", "rest", "motion"), help="as for convert")
+    q.add_argument("--up", choices=("y", "z"), default="y", help="as for convert (default y)")
+    q.add_argument("--as", dest="as_", choices=("samples", "motion"), help="as for convert")
+    q.add_argument("--device-id", metavar="NAME", help="as for convert")
+    q.add_argument("--character", type=int, metavar="N", help="as for convert")
+
+    q = batch_job("fuse", "Fuse every capture folder of --in (session.mcap or inertial.npz/.mvnx/.bvh; kinect_fits.npz "
+                          "or fits/; optional chair.ply, chair_poses.npz) into OUT/<folder>/fused.npz, "
+                          "fuse_report.json and plots, as `fuse` does.")
+    q.add_argument("--online", action="store_true", help="as for fuse")
+    q.add_argument("--lag", type=float, default=0.1, metavar="SECONDS", help="as for fuse (default 0.1)")
+    q.add_argument("--offset", type=float, metavar="SECONDS", help="as for fuse: the same offset for every capture")
+    q.add_argument("--min-confidence", type=float, metavar="C", help="as for fuse")
+    q.add_argument("--skeleton", metavar="SPEC", help="as for fuse")
+    q.add_argument("--fps", type=float, metavar="N", help="as for fuse")
+    q.add_argument("--full-rotation", action="store_true", help="as for fuse")
+    q.add_argument("--weight", action="append", default=[], metavar="NAME=VALUE", help="as for fuse, repeatable")
+    q.add_argument("--no-plots", action="store_true", help="as for fuse")
+
+    q = batch_job("dataset-build", "The features of every sequence of a dataset folder's split (OUT/<name>.npz), "
+                                   "then OUT/stats.npz and OUT/manifest.json, as `dataset build --from motions:DIR`.")
+    q.add_argument("--split-seed", type=int, metavar="S", help="as for dataset build")
+    q.add_argument("--phases", choices=("starke", "ramp"), default="starke", help="as for dataset build")
+
+    q = batch_job("synth-eval", "Table 3 per sequence of a dataset folder's test split (OUT/<name>.json), then "
+                                "OUT/results.json and OUT/table3.md pooled over them, as `eval` does.")
+    q.add_argument("--ckpt", type=Path, metavar="CKPT", help="as for eval (default: the shipped model)")
+    q.add_argument("--seconds", type=float, metavar="S", help="as for eval (default 20)")
+    q.add_argument("--seed", type=int, default=0, help="as for eval (default 0)")
+
     p = job("demo", "Replay every shipped device stream through its real transport, record them at once into a session, "
                     "inspect it; then fuse a simulated human-chair capture (out/demo-fusion) and score it against its truth.")
     p.add_argument("--out", type=Path, default=ROOT / "out" / "demo-session.mcap", help="where the session goes (default out/demo-session.mcap)")
@@ -378,7 +444,7 @@ def build_parser() -> argparse.ArgumentParser:
 # job name -> its module in jobs/ (imported when run, so that `--help` and light jobs load little)
 JOBS = {name: f"jobs.{name}" for name in ("devices", "decode", "record", "preview", "inspect", "calibrate", "convert",
                                           "fuse", "replay", "dataset", "train", "model",
-                                          "synth", "extend", "fill", "eval", "demo")}
+                                          "synth", "extend", "fill", "eval", "demo", "batch")}
 
 
 def run_job(args: argparse.Namespace) -> int:

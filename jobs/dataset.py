@@ -53,6 +53,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+from collections.abc import Mapping
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -277,6 +278,94 @@ class RunningStats:
 
 
 # ---- build ------------------------------------------------------------------------------------------
+def sequence_feature_arrays(sequence: DatasetSequence, phases: str = "starke") -> dict[str, np.ndarray]:
+    """One sequence's OUT/<name>.npz arrays, in the order they are written: the PoseNet input blocks,
+    the ControlNet input, labels, valid, time, the hands' contacts and targets, the joints, the chair,
+    the interaction, and the training targets (synth.targets). `batch dataset-build` runs this per
+    sequence in its workers."""
+    layouts = couch_layouts(phases)
+    chair = ChairMesh(sequence.chair_vertices, sequence.chair_triangles, name=f"{sequence.name} chair")
+    extractor = FeatureExtractor(chair, FeatureSettings(phases=phases))
+    f = extractor.features(sequence.motion, hand_contacts=sequence.hand_contacts, hand_targets=sequence.hand_targets)
+    targets = couch_targets(extractor, sequence.motion, f)
+    joints = sequence.motion.joints if not f.resampled else sequence.motion.resample(SERIES_FPS).joints
+    return {**{b: f.block(b) for b in layouts.posenet_input.names}, "controlnet": f.controlnet, "labels": f.labels,
+            "valid": f.valid, "time": f.time, "hand_contacts": f.hand_contacts, "hand_targets": f.hand_targets,
+            "joints": joints.astype(np.float32), "chair_vertices": sequence.chair_vertices,
+            "chair_triangles": sequence.chair_triangles, "interaction": np.array(sequence.interaction),
+            **targets.arrays()}
+
+
+class FeatureSummary:
+    """What OUT/stats.npz and OUT/manifest.json hold, gathered sequence by sequence: the train split's
+    normalisation statistics (RunningStats of each network's inputs and targets) and one manifest row
+    per sequence. `dataset build` adds each sequence as it makes it; `batch dataset-build` reads the
+    workers' files back one at a time."""
+
+    def __init__(self, phases: str):
+        self.phases = phases
+        self.layouts = layouts = couch_layouts(phases)
+        self.pose = RunningStats(layouts.posenet_input.total)
+        self.control = RunningStats(layouts.controlnet_input.total)
+        self.target_layouts = {"posenet_output": layouts.posenet_output, "gating_input": layouts.gating_input,
+                               "controlnet_output": layouts.controlnet_output}
+        self.targets = {name: RunningStats(layout.total) for name, layout in self.target_layouts.items()}
+        self.contacts = {"contactnet_input": RunningStats(layouts.contactnet_input.total),
+                         "contactnet_output": RunningStats(layouts.contactnet_output.total)}
+        self.rows: list[dict] = []
+
+    def add(self, name: str, file: str, a: Mapping[str, np.ndarray], *, train: bool, interaction: str,
+            meta: Mapping | None) -> None:
+        """One sequence's arrays (sequence_feature_arrays); its statistics count when it is in the train split."""
+        valid, pair_valid = a["valid"], a["pair_valid"]
+        if train:
+            posenet = np.concatenate([a[b] for b in self.layouts.posenet_input.names], axis=1).astype(np.float32)
+            self.pose.add(posenet[valid])
+            self.control.add(a["controlnet"][valid])
+            for key, stats in self.targets.items():
+                stats.add(a[key][pair_valid])
+            for key, stats in self.contacts.items():
+                stats.add(a[key])
+        frames = len(a["time"])
+        self.rows.append({"name": name, "file": file, "frames": frames, "valid_frames": int(valid.sum()),
+                          "pairs": len(pair_valid), "valid_pairs": int(pair_valid.sum()),
+                          "contactnet_pairs": len(a["contactnet_mask"]), "minutes": round(frames / SERIES_FPS / 60, 4),
+                          "interaction": interaction, "split": "train" if train else "test", "meta": meta})
+
+    def write(self, out: Path, *, source: str, split: dict, not_in_split: list[str], log=sys.stderr) -> dict:
+        """OUT/stats.npz and OUT/manifest.json, atomically; returns the manifest."""
+        extra = {}
+        for key, stats in self.targets.items():
+            extra[f"{key}_mean"], extra[f"{key}_std"] = stats.result()
+        contact_count = self.contacts["contactnet_input"].count
+        if contact_count == 0:
+            print("no ContactNet pair (seated segment) in the train split: its statistics are mean 0, std 1", file=log)
+        for key, stats in self.contacts.items():
+            size = len(stats.mean)
+            extra[f"{key}_mean"], extra[f"{key}_std"] = stats.result() if contact_count else (
+                np.zeros(size, np.float32), np.ones(size, np.float32))
+        pose_mean, pose_std = self.pose.result()
+        control_mean, control_std = self.control.result()
+        with atomic_output(out / "stats.npz", "wb") as handle:
+            np.savez(handle, posenet_input_mean=pose_mean, posenet_input_std=pose_std,
+                     controlnet_input_mean=control_mean, controlnet_input_std=control_std,
+                     train_frames=np.array(self.pose.count), train_pairs=np.array(self.targets["posenet_output"].count),
+                     contactnet_train_pairs=np.array(contact_count), **extra)
+        layouts = self.layouts
+        sizes = {b: layouts.posenet_input.size(b) for b in layouts.posenet_input.names}
+        sizes.update(posenet_input=layouts.posenet_input.total, controlnet=layouts.controlnet_input.total, labels=5)
+        sizes.update({key: layout.total for key, layout in self.target_layouts.items()})
+        sizes.update(contactnet_input=layouts.contactnet_input.total, contactnet_output=layouts.contactnet_output.total)
+        manifest = {"format": DATASET_MANIFEST_FORMAT, "source": source, "fps": SERIES_FPS, "phases": self.phases,
+                    "layout_version": layouts.version, "layout_fingerprint": layouts.fingerprint(),
+                    "sizes": sizes, "split": split, "not_in_split": not_in_split, "stats": "stats.npz",
+                    "stats_train_frames": self.pose.count, "sequences": self.rows}
+        with atomic_output(out / "manifest.json") as handle:
+            json.dump(manifest, handle, indent=2)
+            handle.write("\n")
+        return manifest
+
+
 def _source(spec: str) -> tuple[list[DatasetSequence], dict | None, str]:
     """(sequences, the folder's split or None, a description) of --from."""
     if spec == "cmu":
@@ -332,77 +421,19 @@ def build_dataset(spec: str | list[str], out: Path, split_seed: int | None = Non
     unsplit = sorted(set(names) - set(split["train"]) - set(split["test"]))
     in_split = set(split["train"]) | set(split["test"])
     sequences = [s for s in sequences if s.name in in_split]
-    settings = FeatureSettings(phases=phases)
-    layouts = couch_layouts(phases)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         raise UsageError(f"cannot create {out}: {error.strerror or error}") from None
-    pose_stats = RunningStats(layouts.posenet_input.total)
-    control_stats = RunningStats(layouts.controlnet_input.total)
-    target_layouts = {"posenet_output": layouts.posenet_output, "gating_input": layouts.gating_input,
-                      "controlnet_output": layouts.controlnet_output}
-    target_stats = {name: RunningStats(layout.total) for name, layout in target_layouts.items()}
-    contact_stats = {"contactnet_input": RunningStats(layouts.contactnet_input.total),
-                     "contactnet_output": RunningStats(layouts.contactnet_output.total)}
-    rows = []
+    summary = FeatureSummary(phases)
     for seq in sequences:
-        chair = ChairMesh(seq.chair_vertices, seq.chair_triangles, name=f"{seq.name} chair")
-        extractor = FeatureExtractor(chair, settings)
-        f = extractor.features(seq.motion, hand_contacts=seq.hand_contacts, hand_targets=seq.hand_targets)
-        targets = couch_targets(extractor, seq.motion, f)
-        posenet = f.posenet_input()
-        if seq.name in split["train"]:
-            pose_stats.add(posenet[f.valid])
-            control_stats.add(f.controlnet[f.valid])
-            for name, stats in target_stats.items():
-                stats.add(getattr(targets, name)[targets.pair_valid])
-            for name, stats in contact_stats.items():
-                stats.add(getattr(targets, name))
-        joints = seq.motion.joints if not f.resampled else seq.motion.resample(SERIES_FPS).joints
+        a = sequence_feature_arrays(seq, phases)
         with atomic_output(out / f"{seq.name}.npz", "wb") as handle:
-            np.savez(handle, **{b: f.block(b) for b in layouts.posenet_input.names}, controlnet=f.controlnet,
-                     labels=f.labels, valid=f.valid, time=f.time, hand_contacts=f.hand_contacts,
-                     hand_targets=f.hand_targets, joints=joints.astype(np.float32),
-                     chair_vertices=seq.chair_vertices, chair_triangles=seq.chair_triangles,
-                     interaction=np.array(seq.interaction), **targets.arrays())
-        rows.append({"name": seq.name, "file": f"{seq.name}.npz", "frames": f.frame_count,
-                     "valid_frames": int(f.valid.sum()), "pairs": targets.pair_count,
-                     "valid_pairs": int(targets.pair_valid.sum()),
-                     "contactnet_pairs": len(targets.contactnet_mask),
-                     "minutes": round(f.frame_count / SERIES_FPS / 60, 4),
-                     "interaction": seq.interaction, "split": "train" if seq.name in split["train"] else "test",
-                     "meta": seq.meta})
-        print(f"{seq.name}: {f.frame_count} frames, {seq.interaction}", file=log)
-    pose_mean, pose_std = pose_stats.result()
-    control_mean, control_std = control_stats.result()
-    extra_stats = {}
-    for name, stats in target_stats.items():
-        extra_stats[f"{name}_mean"], extra_stats[f"{name}_std"] = stats.result()
-    contact_count = contact_stats["contactnet_input"].count
-    if contact_count == 0:
-        print("no ContactNet pair (seated segment) in the train split: its statistics are mean 0, std 1", file=log)
-    for name, stats in contact_stats.items():
-        size = len(stats.mean)
-        extra_stats[f"{name}_mean"], extra_stats[f"{name}_std"] = stats.result() if contact_count else (
-            np.zeros(size, np.float32), np.ones(size, np.float32))
-    with atomic_output(out / "stats.npz", "wb") as handle:
-        np.savez(handle, posenet_input_mean=pose_mean, posenet_input_std=pose_std,
-                 controlnet_input_mean=control_mean, controlnet_input_std=control_std,
-                 train_frames=np.array(pose_stats.count), train_pairs=np.array(target_stats["posenet_output"].count),
-                 contactnet_train_pairs=np.array(contact_count), **extra_stats)
-    sizes = {b: layouts.posenet_input.size(b) for b in layouts.posenet_input.names}
-    sizes.update(posenet_input=layouts.posenet_input.total, controlnet=layouts.controlnet_input.total, labels=5)
-    sizes.update({name: layout.total for name, layout in target_layouts.items()})
-    sizes.update(contactnet_input=layouts.contactnet_input.total, contactnet_output=layouts.contactnet_output.total)
-    manifest = {"format": DATASET_MANIFEST_FORMAT, "source": source, "fps": SERIES_FPS, "phases": phases,
-                "layout_version": layouts.version, "layout_fingerprint": layouts.fingerprint(),
-                "sizes": sizes, "split": split, "not_in_split": unsplit, "stats": "stats.npz",
-                "stats_train_frames": pose_stats.count, "sequences": rows}
-    with atomic_output(out / "manifest.json") as handle:
-        json.dump(manifest, handle, indent=2)
-        handle.write("\n")
-    return manifest
+            np.savez(handle, **a)
+        summary.add(seq.name, f"{seq.name}.npz", a, train=seq.name in split["train"], interaction=seq.interaction,
+                    meta=seq.meta)
+        print(f"{seq.name}: {len(a['time'])} frames, {seq.interaction}", file=log)
+    return summary.write(out, source=source, split=split, not_in_split=unsplit, log=log)
 
 
 # ---- inspect ----------------------------------------------------------------------------------------
