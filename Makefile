@@ -41,6 +41,7 @@ bench: system $(STAMP)
 	$(VPY) benchmarks/train.py
 	$(VPY) benchmarks/synth.py
 	$(VPY) benchmarks/preview.py
+	$(VPY) benchmarks/batch.py
 	$(VPY) benchmarks/record.py --duration 30
 
 # Regenerates the shipped recorded streams in data/streams from the project's own simulated body motion.

@@ -441,7 +441,7 @@ def fuse_task(task: Task) -> None:
     except OSError as error:
         raise UsageError(f"cannot create {out}: {error.strerror or error}") from None
     run_fuse(files["inertial"], files["fits"], out / FUSED_FILE, out / FUSE_REPORT_FILE, chair=files["chair"],
-             chair_poses=files["chair_poses"], progress=False, **task.options)
+             chair_poses=files["chair_poses"], progress=False, solver_workers=1, **task.options)
 
 
 def _read_sequence(folder: Path):

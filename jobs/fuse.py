@@ -19,6 +19,7 @@ from body.skeleton import pose_to_matrices
 from core.errors import UsageError
 from core.files import atomic_output
 from fusion.fuse import FuseOptions, fuse
+from fusion.solve import SolverSettings
 from fusion.sync import angular_speed
 from ingest.chairs import load_chair_mesh, load_chair_poses
 from ingest.motion_files import motion_from_session, read_motion
@@ -44,7 +45,9 @@ def run_fuse(imu_path: Path, fits_path: Path, out: Path, report_path: Path, *, c
              chair_poses: Path | None = None, online: bool = False, offset_s: float | None = None,
              skeleton: str | None = None, fps: float | None = None, lag_s: float = 0.1, plots: bool = True,
              progress: bool = True, yaw_only: bool = True, weights: dict | None = None,
-             min_confidence: float | None = None) -> dict:
+             min_confidence: float | None = None, solver_workers: int | None = None) -> dict:
+    """The `fuse` job on files. solver_workers: processes the offline smoother may use (default one per
+    core; `batch fuse` passes 1, its own workers already fill the cores)."""
     if out.suffix.lower() != ".npz":
         raise UsageError(f"--out {out}: the fused Motion is written as .npz")
     if report_path.suffix.lower() != ".json":
@@ -61,7 +64,8 @@ def run_fuse(imu_path: Path, fits_path: Path, out: Path, report_path: Path, *, c
     if chair is not None:
         points = load_chair_mesh(chair)
     options = fuse_options(online=online, offset_s=offset_s, fps=fps, lag_s=lag_s, yaw_only=yaw_only,
-                           min_sync_confidence=min_confidence, weights=weights or {})
+                           min_sync_confidence=min_confidence, weights=weights or {},
+                           solver=SolverSettings(workers=solver_workers))
     bar = None
     callback = None
     if progress:
