@@ -22,7 +22,6 @@ import contextlib
 import io
 import json
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -30,6 +29,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from benchmarks.machine import cpu_name
 from jobs.batch_engine import Task, TaskResult  # light: the pool's spawned workers import this file too
 
 WORKER_COUNTS = (1, 2)
@@ -37,16 +37,6 @@ ENGINES = ("local", "ray")
 OVERHEAD_WORKERS = 2
 BASE_NOOP_TASKS = 10
 REPEATS = 3
-
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _memory_gb() -> float | None:
@@ -217,7 +207,7 @@ def measure(scratch: Path, args) -> dict:
         ray_cost, startup = ray_costs(scratch, args.noop_tasks)
         costs.append(ray_cost)
     by_length = fuse_cost_by_length(scratch, args.seconds, args.long_seconds)
-    return {"benchmark": "batch", "machine": f"{_cpu_name()}, {os.cpu_count()} cores, {_memory_gb()} GB",
+    return {"benchmark": "batch", "machine": f"{cpu_name()}, {os.cpu_count()} cores, {_memory_gb()} GB",
             "note": "wall times on a shared machine: load_average_before_after shows what else ran",
             "ray": _ray_version(), "captures": args.captures, "capture_seconds": args.seconds,
             "captures_written_s": round(made, 2), "fuse": runs, "per_task_cost": costs, "ray_cluster": startup,

@@ -43,6 +43,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.machine import cpu_name  # noqa: E402
+
 import numpy as np  # noqa: E402
 
 from core.rotations import quat_from_axis_angle, quat_to_axis_angle  # noqa: E402
@@ -349,16 +351,6 @@ def speed(minutes: tuple[float, float], seed: int, log) -> dict:
     return out
 
 
-def _cpu_name() -> str:
-    """The CPU model from /proc/cpuinfo (Linux), else what platform says."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
 
 def real_motions(quick: bool, seed: int, log) -> dict:
     """The CMU clips and the Xsens take at both REAL_NOISE settings (skipped, saying why, where absent)."""
@@ -426,7 +418,7 @@ def main() -> None:
         truths["real take"] = {"skipped": f"{REAL_TAKE} not found (the ../shared folder beside the project is absent)"}
     truths.update(real_motions(args.quick, args.seed, log))
     result = {"benchmark": "fusion",
-              "machine": f"{_cpu_name()}, {os.cpu_count()} cores, "
+              "machine": f"{cpu_name()}, {os.cpu_count()} cores, "
                          f"Python {platform.python_version()}, {os.environ['OMP_NUM_THREADS']} BLAS threads",
               "truths": truths}
     if not args.no_speed:

@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -23,19 +22,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np
 
+from benchmarks.machine import cpu_name
+
 RATE_HZ = 240.0
 FIT_HZ = 30.0
 TARGET_REFRESH_HZ = 30.0
-
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 class ListedFits:
@@ -54,12 +45,11 @@ class ListedFits:
 
 
 def make_inputs(seconds: float):
-    from preview.fits_source import FitFrame
-
     from body.skeleton import skeleton_from_height
     from body.so3 import matrices_to_axis_angle
     from core.conventions import MVN_SEGMENTS, NS_PER_S
     from core.samples import Sample
+    from preview.fits_source import FitFrame
     from preview.live import mvn_body_frame
     from sim.segment_motion import generate_motion
 
@@ -85,10 +75,9 @@ def make_inputs(seconds: float):
 
 
 def run_preview(items, fits, skeleton, speed: float, rrd: Path) -> dict:
-    from preview.view import PreviewView, choose_target
-
     from preview.live import LivePreview, PreviewSettings, play
     from preview.monitor import DeviceMonitor
+    from preview.view import PreviewView, choose_target
 
     view = PreviewView(choose_target(rrd, False), application_id="couch-mocap preview benchmark")
     clock = {"now": 0.0}
@@ -120,7 +109,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         live = run_preview(items, fits, skeleton, 1.0, Path(tmp) / "live.rrd")
         fast = run_preview(items, fits, skeleton, 0.0, Path(tmp) / "fast.rrd")
-    out = {"benchmark": "preview", "machine": f"{_cpu_name()}, {os.cpu_count()} cores",
+    out = {"benchmark": "preview", "machine": f"{cpu_name()}, {os.cpu_count()} cores",
            "devices": "xsens-mvn 23 segments + 3 loose IMUs, each 240 Hz; Kinect fits 30 Hz",
            "session_s": args.seconds, "real_time": live, "as_fast_as_possible": fast,
            "target_refresh_hz": TARGET_REFRESH_HZ,
