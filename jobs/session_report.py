@@ -718,7 +718,9 @@ def _header(summary: Mapping) -> dict:
     meta = summary.get("metadata") or {}
     session_meta = meta.get("session") or {}
     subject = session_meta.get("subject")
-    details = meta.get("subject") or {}
+    # the subject record repeats the name beside the body measurements: the name once, then the rest
+    details = {k: v for k, v in (meta.get("subject") or {}).items()
+               if v not in ("", None) and not (k == "name" and v == subject)}
     if details:
         subject = " ".join(str(p) for p in (subject, ", ".join(f"{k}={v}" for k, v in details.items())) if p)
     return {"path": summary.get("path"),

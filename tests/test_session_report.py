@@ -400,3 +400,10 @@ def test_jitter_per_group_is_the_jerk_of_that_groups_joints_only():
     jitter = jitter_by_group(joints, t)
     assert jitter["left leg"] == pytest.approx(6.0, rel=1e-6)
     assert all(v == pytest.approx(0.0, abs=1e-6) for g, v in jitter.items() if g != "left leg")
+
+
+def test_the_header_names_the_subject_once_with_its_measurements():
+    from jobs.session_report import _header
+
+    summary = {"metadata": {"session": {"subject": "P01"}, "subject": {"name": "P01", "height_m": "1.78", "shoe_m": ""}}}
+    assert _header(summary)["subject"] == "P01 height_m=1.78"
