@@ -1,4 +1,4 @@
-"""Shared test fixtures: the real recordings in ../shared/data/real, when present."""
+"""Shared test fixtures: the real recordings in ../shared/data/real, when present; one torch thread."""
 from __future__ import annotations
 
 import os
@@ -23,6 +23,19 @@ def real_data() -> Path:
     if not REAL_DATA.is_dir():
         pytest.skip(f"real recordings not found at {REAL_DATA} (the ../shared folder beside the project is absent)")
     return REAL_DATA
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One torch thread for a module (``pytestmark = pytest.mark.usefixtures("one_torch_thread")``): the
+    networks' small matrices gain nothing from two, and on the test machine's two shared cores torch's
+    thread pool spin-waits on a busy core and turns a millisecond step into half a second."""
+    import torch  # here, not at the top: most test modules never load torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 def mvnx_joint_point(take, segment: str, point: str):

@@ -15,7 +15,6 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-import torch
 
 import cli
 from body.motion import Motion, load_motion, save_motion, smpl_to_smplh
@@ -86,12 +85,7 @@ def seam_offsets(motion: Motion, a: int, b: int) -> tuple[float, float]:
     return float(position), float(np.degrees(angle))
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

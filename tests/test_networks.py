@@ -54,14 +54,7 @@ def sizes_of(table, prefix: str) -> list[tuple[int, int]]:
     return [(r["in_size"], r["out_size"]) for r in table if r["name"].startswith(prefix + ".")]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """One torch thread: these networks' small matrices gain nothing from two, and on a machine
-    whose cores are busy the second thread's waits made a training step 20 times slower."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

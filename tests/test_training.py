@@ -32,14 +32,7 @@ SMALL = small_config("starke")
 CLASSES = {"contactnet": ContactNet, "controlnet": ControlNet, "posenet": PoseNet}
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    # the test machine's two cores are shared: torch's thread pool spin-waits on a busy core and
-    # turns a millisecond step into half a second
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
