@@ -151,6 +151,40 @@ def average_chair_pose(poses: ChairPoses) -> ChairPose:
 
 
 # ---- the mesh and contacts ------------------------------------------------------------------------
+class ChairSurface:
+    """Chair surface points (P, 3) in the scene frame (m) with their search tree, built once: chair_contacts
+    for a whole take, or contacts() frame after frame (the live preview) without a tree per call."""
+
+    def __init__(self, chair_points_scene: np.ndarray):
+        pts = np.asarray(chair_points_scene, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] == 0 or not np.all(np.isfinite(pts)):
+            raise InputError(f"chair contacts: the chair points must be a non-empty finite (P, 3) array, not {pts.shape}")
+        self.points = pts
+        self.tree = cKDTree(pts)
+
+    def contacts(self, joints: np.ndarray, *, threshold_m: float | np.ndarray = CHAIR_CONTACT_THRESHOLD_M,
+                 joints_considered=CHAIR_CONTACT_JOINTS) -> np.ndarray:
+        """(T, 24, 3) joint positions (scene frame, m) -> (T, 24) bool, as chair_contacts."""
+        j = np.asarray(joints, dtype=np.float64)
+        if j.ndim != 3 or j.shape[1:] != (JOINT_COUNT, 3):
+            raise InputError(f"chair contacts: joints must be (T, {JOINT_COUNT}, 3), not {j.shape}")
+        limit = np.broadcast_to(np.asarray(threshold_m, dtype=np.float64), (JOINT_COUNT,))
+        if not np.all(np.isfinite(limit)) or np.any(limit < 0):
+            raise UsageError(f"chair contact thresholds must be non-negative metres, not {threshold_m}")
+        chosen = np.array(sorted({int(i) for i in joints_considered}), dtype=int)
+        if chosen.size and (chosen.min() < 0 or chosen.max() >= JOINT_COUNT):
+            raise UsageError(f"chair contact joints must be SMPL joint indices 0..{JOINT_COUNT - 1}")
+        out = np.zeros(j.shape[:2], bool)
+        if chosen.size == 0 or j.shape[0] == 0:
+            return out
+        query = j[:, chosen].reshape(-1, 3)
+        finite = np.all(np.isfinite(query), axis=1)
+        dist = np.full(query.shape[0], np.inf)
+        dist[finite], _ = self.tree.query(query[finite], distance_upper_bound=float(limit[chosen].max()) + 1e-12)
+        out[:, chosen] = dist.reshape(j.shape[0], chosen.size) <= limit[chosen]
+        return out
+
+
 def chair_contacts(joints: np.ndarray, chair_points_scene: np.ndarray, *,
                    threshold_m: float | np.ndarray = CHAIR_CONTACT_THRESHOLD_M,
                    joints_considered=CHAIR_CONTACT_JOINTS) -> np.ndarray:
@@ -158,24 +192,4 @@ def chair_contacts(joints: np.ndarray, chair_points_scene: np.ndarray, *,
     -> (T, 24) bool: the joint is one of ``joints_considered`` and a chair point lies within
     threshold_m of it (scalar, or (24,) per joint; see CHAIR_CONTACT_THRESHOLD_M for the number).
     Non-finite joints are never in contact."""
-    j = np.asarray(joints, dtype=np.float64)
-    pts = np.asarray(chair_points_scene, dtype=np.float64)
-    if j.ndim != 3 or j.shape[1:] != (JOINT_COUNT, 3):
-        raise InputError(f"chair contacts: joints must be (T, {JOINT_COUNT}, 3), not {j.shape}")
-    if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] == 0 or not np.all(np.isfinite(pts)):
-        raise InputError(f"chair contacts: the chair points must be a non-empty finite (P, 3) array, not {pts.shape}")
-    limit = np.broadcast_to(np.asarray(threshold_m, dtype=np.float64), (JOINT_COUNT,))
-    if not np.all(np.isfinite(limit)) or np.any(limit < 0):
-        raise UsageError(f"chair contact thresholds must be non-negative metres, not {threshold_m}")
-    chosen = np.array(sorted({int(i) for i in joints_considered}), dtype=int)
-    if chosen.size and (chosen.min() < 0 or chosen.max() >= JOINT_COUNT):
-        raise UsageError(f"chair contact joints must be SMPL joint indices 0..{JOINT_COUNT - 1}")
-    out = np.zeros(j.shape[:2], bool)
-    if chosen.size == 0 or j.shape[0] == 0:
-        return out
-    query = j[:, chosen].reshape(-1, 3)
-    finite = np.all(np.isfinite(query), axis=1)
-    dist = np.full(query.shape[0], np.inf)
-    dist[finite], _ = cKDTree(pts).query(query[finite], distance_upper_bound=float(limit[chosen].max()) + 1e-12)
-    out[:, chosen] = dist.reshape(j.shape[0], chosen.size) <= limit[chosen]
-    return out
+    return ChairSurface(chair_points_scene).contacts(joints, threshold_m=threshold_m, joints_considered=joints_considered)

@@ -59,16 +59,18 @@ class PreviewOptions:
 
 
 def load_chair(mesh: Path, pose: Path | None) -> tuple:
-    """(vertices, faces, rotation, translation): the mesh in its frame and its averaged pose (identity
-    without --chair-pose: the mesh is then taken as placed in the scene)."""
+    """(vertices, faces, rotation, translation, surface points): the mesh in its frame, its averaged pose
+    (identity without --chair-pose: the mesh is then taken as placed in the scene) and points sampled on
+    its surface, as `fuse` finds contacts against."""
     from fusion.chair import average_chair_pose
-    from ingest.chairs import load_chair_poses, load_chair_triangles
+    from ingest.chairs import load_chair_mesh, load_chair_poses, load_chair_triangles
 
     vertices, faces = load_chair_triangles(mesh)
+    surface = load_chair_mesh(mesh)
     if pose is None:
-        return vertices, faces, np.eye(3), np.zeros(3)
+        return vertices, faces, np.eye(3), np.zeros(3), surface
     averaged = average_chair_pose(load_chair_poses(pose))
-    return vertices, faces, averaged.rotation, averaged.translation
+    return vertices, faces, averaged.rotation, averaged.translation, surface
 
 
 def fit_source(spec: str | None):
@@ -106,7 +108,6 @@ class PreviewRun:
         self.live = LivePreview(self.view, self.monitor, skeleton_from_height(options.height_m), settings,
                                 fits=self.fits, chair=chair, fuse=self.fits is not None)
         self.started = time.perf_counter()
-        self.cpu_started = time.process_time()
 
     def describe(self) -> dict:
         target = getattr(self.view, "target", self.target)  # the view may have fallen back from native to web
@@ -123,7 +124,7 @@ class PreviewRun:
         return {**self.describe(), "items": counts.items, "refreshes": counts.ticks,
                 "body_frames": counts.body_frames, "fused_frames": counts.fused_frames, "fits": counts.fits,
                 "dropped_before_preview": counts.dropped_upstream,
-                "rejected_fits": getattr(self.fits, "rejected", None) and dict(self.fits.rejected),
+                "rejected_fits": None if self.fits is None else dict(self.fits.rejected),
                 "preview_busy_share": round(counts.busy_s / wall, 4)}
 
     def close(self) -> None:

@@ -353,7 +353,9 @@ class LivePreview:
     """The state of the preview and its refresh: feed() items in session time, tick() logs to the view.
 
     view: a preview.view.PreviewView (or anything with its methods). monitor: a
-    preview.monitor.DeviceMonitor. chair: (vertices, faces or None, rotation, translation) logged once."""
+    preview.monitor.DeviceMonitor. chair: (vertices, faces or None, rotation, translation, surface points),
+    the mesh in its frame and its pose, logged once, and points on its surface (ingest.chairs.load_chair_mesh:
+    the vertices alone miss the middle of a large face) that the hands' contacts are found against."""
 
     def __init__(self, view: Any, monitor: Any, skeleton: Skeleton, settings: PreviewSettings = PreviewSettings(),
                  *, fits: Any = None, chair: tuple | None = None, fuse: bool = True):
@@ -368,13 +370,16 @@ class LivePreview:
         self._flags: list[AlgorithmFlag] = []
         self._flags_said_detection = False
         self.kinect_joints: np.ndarray | None = None
-        self.chair_points: np.ndarray | None = None
+        self.chair_surface = None  # fusion.chair.ChairSurface in the scene: the hands' contacts
         self.next_tick_s: float | None = None
         self.next_panel_s: float | None = None
         if chair is not None:
-            vertices, faces, rotation, translation = chair
+            from fusion.chair import ChairSurface
+
+            vertices, faces, rotation, translation, surface = chair
             view.chair(vertices, faces, rotation, translation)
-            self.chair_points = np.asarray(vertices, np.float64) @ np.asarray(rotation).T + np.asarray(translation)
+            self.chair_surface = ChairSurface(np.asarray(surface, np.float64) @ np.asarray(rotation).T
+                                              + np.asarray(translation))
         if self.fusion is not None:
             view.fused_lag(0.0, self.fusion.lag_frames / settings.fuse_hz)
 
@@ -458,10 +463,8 @@ class LivePreview:
             feet = contact_points(body.joints[None])[0]
             flags = body.contacts if body.contacts is not None else np.zeros(4, bool)
             hands = hand_flags = None
-            if self.chair_points is not None:
-                from fusion.chair import chair_contacts
-
-                touching = chair_contacts(body.joints[None], self.chair_points)[0]
+            if self.chair_surface is not None:
+                touching = self.chair_surface.contacts(body.joints[None])[0]
                 hands, hand_flags = body.joints[list(HANDS)], touching[list(HANDS)]
             view.contacts(t, feet, flags, hands, hand_flags)
         if self.kinect_joints is not None:

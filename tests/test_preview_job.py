@@ -129,3 +129,28 @@ def test_record_with_the_preview_keeps_every_sample_and_saves_the_view_with_the_
     entities = read_recording(rrd)
     assert CHAIR in entities and BODIES["inertial"] in entities and SKELETON in entities
     assert device_path("link", "suit") in entities
+
+
+def test_a_hand_on_the_middle_of_a_large_chair_face_is_lit_though_no_vertex_is_near(tmp_path):
+    """The hands' contacts are found against points sampled on the chair's surface, as `fuse` does: a
+    seat of two triangles 0.8 m wide has no vertex within 0.5 m of its middle."""
+    from ingest.chairs import save_chair_triangles
+    from jobs.preview import load_chair
+    from preview.live import HANDS, LivePreview
+    from tests.test_preview_live import QuietMonitor, RecordingView, mvn_samples
+
+    sample = mvn_samples()[0]
+    skeleton = skeleton_from_height(1.75)
+    hand = mvn_body_frame(sample, skeleton).joints[HANDS[1]]
+    corners = hand + np.array([[-0.4, -0.4, 0.0], [0.4, -0.4, 0.0], [0.4, 0.4, 0.0], [-0.4, 0.4, 0.0]])
+    mesh = tmp_path / "seat.ply"
+    save_chair_triangles(corners, np.array([[0, 1, 2], [0, 2, 3]]), mesh)
+    chair = load_chair(mesh, None)
+    assert np.linalg.norm(chair[0] - hand, axis=1).min() > 0.5  # no vertex near the hand
+    view = RecordingView()
+    live = LivePreview(view, QuietMonitor(), skeleton, fuse=False, chair=chair)
+    live.feed("suit", sample, sample.session_time_ns)
+    live.tick(sample.session_time_ns, force=True)
+    _, args, _ = view.named("contacts")[-1]
+    hand_flags = args[4]
+    assert list(hand_flags) == [False, True]
