@@ -171,25 +171,27 @@ class LiveFusion:
         self._waiting_said = False
 
     # inputs
-    def add_fit(self, time_s: float, poses: np.ndarray, trans: np.ndarray) -> None:
+    def add_fit(self, time_s: float, poses: np.ndarray, trans: np.ndarray) -> np.ndarray | None:
+        """One Kinect fit; returns its joints (24, 3), or None when it is refused (counted)."""
         poses, trans = np.asarray(poses, np.float64), np.asarray(trans, np.float64)
         if poses.shape[-1] < 72 or trans.shape != (3,) or not (np.isfinite(poses).all() and np.isfinite(trans).all()):
             self.rejected_fits += 1
-            return
+            return None
         t = float(time_s) - self.settings.offset_s
         if self.fits and t <= self.fits[-1][0]:
             self.rejected_fits += 1  # a fit that does not advance in time: a resent or reordered datagram
-            return
+            return None
         local = pose_to_matrices(poses[:72])
-        joints = forward_kinematics(self.skeleton, local[None], trans[None]).positions[0]
-        self.fits.append((t, local, trans, np.array(joints)))
-        self.sync_fits.append((float(time_s), local, np.array(joints)))
+        joints = np.array(forward_kinematics(self.skeleton, local[None], trans[None]).positions[0])
+        self.fits.append((t, local, trans, joints))
+        self.sync_fits.append((float(time_s), local, joints))
         while self.sync_fits and self.sync_fits[0][0] < float(time_s) - self.settings.sync_window_s:
             self.sync_fits.popleft()
         # fits older than the frames still to come are no longer needed
         while len(self.fits) > 2 and self.fits[1][0] < (self.next_time or -np.inf) - self.dt - self.settings.fit_wait_s \
                 - self.settings.kinect_max_gap_s:
             self.fits.popleft()
+        return joints
 
     def fit_at(self, time_s: float):
         """The Kinect body at ``time_s``: (local, trans, joints) interpolated between the fits either side
@@ -434,13 +436,16 @@ class LivePreview:
     def poll_fits(self) -> None:
         if self.fit_source is None:
             return
-        for fit in self.fit_source.poll():
-            self.counts.fits += 1
-            local = pose_to_matrices(np.asarray(fit.poses, np.float64)[:72])
+        fits = self.fit_source.poll()
+        self.counts.fits += len(fits)
+        if self.fusion is not None:
+            for fit in fits:
+                joints = self.fusion.add_fit(fit.time_s, fit.poses, fit.trans)
+                self.kinect_joints = self.kinect_joints if joints is None else joints
+        elif fits:  # only the newest is shown
+            local = pose_to_matrices(np.asarray(fits[-1].poses, np.float64)[:72])
             self.kinect_joints = np.array(forward_kinematics(self.skeleton, local[None],
-                                                             np.asarray(fit.trans, np.float64)[None]).positions[0])
-            if self.fusion is not None:
-                self.fusion.add_fit(fit.time_s, fit.poses, fit.trans)
+                                                             np.asarray(fits[-1].trans, np.float64)[None]).positions[0])
 
     def due(self, now_ns: int) -> bool:
         now_s = now_ns / NS_PER_S
