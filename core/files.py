@@ -1,6 +1,7 @@
 """File helpers at the I/O edge: outputs that are never left half-written, npz files without pickles."""
 from __future__ import annotations
 
+import hashlib
 import os
 import zipfile
 from contextlib import contextmanager
@@ -67,3 +68,17 @@ def finite_floats(arrays, key: str, where: str, error: type[Exception] = InputEr
         frame = int(np.argwhere(bad)[0][0]) if values.ndim else 0
         raise error(f"{where}: key {key!r} has a non-finite value at frame {frame}")
     return values
+
+
+def file_sha256(path: str | Path) -> str:
+    """The sha256 of a file's bytes, read in 1 MB pieces (a dataset's stats.npz for a checkpoint's
+    provenance, a batch's inputs for its manifest); InputError naming the file when it cannot be read."""
+    path = Path(path)
+    digest = hashlib.sha256()
+    try:
+        with open(path, "rb") as handle:
+            for chunk in iter(lambda: handle.read(1 << 20), b""):
+                digest.update(chunk)
+    except OSError as error:
+        raise InputError(f"{path}: cannot read it ({error.strerror or error})") from None
+    return digest.hexdigest()

@@ -71,14 +71,13 @@ from typing import Any
 import numpy as np
 
 from core.errors import InputError, UsageError
-from core.files import atomic_output, load_npz
+from core.files import atomic_output, file_sha256, load_npz
 from core.version import tool_version
 from jobs.batch_engine import Engine, LocalEngine, Task, TaskResult, error_sentence, run_task
 
 MANIFEST_FILE = "batch_manifest.json"
 SUMMARY_FILE = "batch_summary.json"
 MANIFEST_FORMAT = "couch-mocap batch manifest 1"
-HASH_CHUNK = 1 << 20
 HASH_THREADS = 4  # sha256 releases the GIL on large buffers: a few threads read several inputs at once
 CONVERT_TARGETS = ("bvh", "npz", "csv")
 # The files of a capture folder for `batch fuse`, by role: the names each may have. A required role with
@@ -156,22 +155,11 @@ def input_files(path: Path) -> list[Path]:
     return [path]
 
 
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    try:
-        with open(path, "rb") as handle:
-            for chunk in iter(lambda: handle.read(HASH_CHUNK), b""):
-                digest.update(chunk)
-    except OSError as error:
-        raise InputError(f"cannot read {path}: {error.strerror or error}") from None
-    return digest.hexdigest()
-
-
 def _digest_files(paths: Sequence[Path]) -> dict[Path, str]:
     """sha256 of each file, a few at a time."""
     unique = sorted(set(paths))
     with ThreadPoolExecutor(max_workers=HASH_THREADS) as pool:
-        return dict(zip(unique, pool.map(sha256_file, unique)))
+        return dict(zip(unique, pool.map(file_sha256, unique)))
 
 
 def _folder_digest(folder: Path, digests: dict[Path, str]) -> str:

@@ -30,7 +30,6 @@ plateau scheduler's ``best = inf`` or a diverged loss round-trips instead of fai
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import random
@@ -46,7 +45,7 @@ from safetensors.torch import save as safetensors_bytes
 from torch import nn
 
 from core.errors import InputError, UsageError
-from core.files import atomic_output
+from core.files import atomic_output, file_sha256
 from synth.layout import FINGERPRINTS, CouchLayouts, layouts_for
 from synth.networks import ContactNet, ControlNet, CouchConfig, CouchNetworks, PoseNet
 
@@ -192,19 +191,6 @@ class NetworkRun:
         return cls(TrainingState.from_dict(data["training"], f"{where} training"),
                    DatasetProvenance.from_dict(provenance, f"{where} provenance") if provenance is not None else None,
                    data["checkpoint_sha256"])
-
-
-def file_sha256(path: str | Path) -> str:
-    """The sha256 of a file's bytes (a dataset's stats.npz, for ``DatasetProvenance``)."""
-    path = Path(path)
-    digest = hashlib.sha256()
-    try:
-        with open(path, "rb") as handle:
-            for chunk in iter(lambda: handle.read(1 << 20), b""):
-                digest.update(chunk)
-    except OSError as error:
-        raise InputError(f"{path}: cannot read it ({error.strerror or error})") from None
-    return digest.hexdigest()
 
 
 # ---- saving --------------------------------------------------------------------------------------

@@ -48,13 +48,12 @@ import torch
 from torch import nn
 
 from core.errors import InputError, UsageError
-from core.files import load_npz
+from core.files import file_sha256, load_npz
 from synth.checkpoint import (
     NETWORK_CLASSES,
     Checkpoint,
     DatasetProvenance,
     TrainingState,
-    file_sha256,
     load_checkpoint,
     save_checkpoint,
 )

@@ -14,13 +14,13 @@ from safetensors.torch import save_file
 import cli
 import jobs.model
 from core.errors import InputError
+from core.files import file_sha256
 from synth.checkpoint import (
     FORMAT,
     METADATA_KEY,
     DatasetProvenance,
     NetworkRun,
     TrainingState,
-    file_sha256,
     load_checkpoint,
     pack_networks,
     save_checkpoint,
