@@ -18,6 +18,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -172,6 +173,26 @@ def attach_to_recorder(run: PreviewRun):
     return start, stop
 
 
+def recorded_with_preview(options: PreviewOptions, record: Callable[[Callable, Callable], dict], *,
+                          recording_to: Path | None = None) -> dict:
+    """`record --preview` and `preview KIND@URL...`: ``record(on_start, on_end)`` runs record_session with the
+    preview's hooks; the view is flushed, kept served at a terminal (hold_web_view) and closed, and the
+    preview's summary goes into the returned report under "preview"."""
+    preview = PreviewRun(options)
+    extra = {} if recording_to is None else {"recording_to": str(recording_to)}
+    print(json.dumps({**preview.describe(), **extra}), file=sys.stderr, flush=True)
+    start, stop = attach_to_recorder(preview)
+    try:
+        report = record(start, stop)
+        preview.view.flush()
+        preview.hold_web_view()
+    finally:
+        stop()
+        preview.close()
+    report["preview"] = preview.summary()
+    return report
+
+
 def preview_session(path: Path, options: PreviewOptions, speed: float) -> dict:
     from ingest.session import open_session
     from preview.live import play, session_items
@@ -207,18 +228,8 @@ def run(args) -> int:
     if any(Path(s).is_file() for s in args.source):
         raise UsageError("preview takes one session file (.mcap) or device specs KIND@URL, not both or several files")
     out = args.out or default_session_path()
-    preview = PreviewRun(options)
-    print(json.dumps({**preview.describe(), "recording_to": str(out)}), file=sys.stderr, flush=True)
-    start, stop = attach_to_recorder(preview)
-    try:
-        report = record_session(args.source, out, duration_s=args.duration,
-                                on_status=lambda line: print(line, file=sys.stderr, flush=True),
-                                on_start=start, on_end=stop)
-        preview.view.flush()
-        preview.hold_web_view()
-    finally:
-        stop()
-        preview.close()
-    report["preview"] = preview.summary()
+    report = recorded_with_preview(options, lambda start, end: record_session(
+        args.source, out, duration_s=args.duration, on_status=lambda line: print(line, file=sys.stderr, flush=True),
+        on_start=start, on_end=end), recording_to=out)
     print(json.dumps(report, indent=2))
     return 1 if report.get("failure") else 0

@@ -104,24 +104,20 @@ def run(args) -> int:
     if args.duration is not None and args.duration <= 0:
         raise UsageError("--duration must be positive")
     body = key_floats(args.body, "--body", "a number in metres")
-    preview = hooks = None
+    meta = key_values(args.meta, "--meta")
+
+    def record(on_start=None, on_end=None) -> dict:
+        return record_session(args.spec, args.out, duration_s=args.duration, subject=args.subject, meta=meta, body=body,
+                              chair=args.chair, on_status=lambda line: print(line, file=sys.stderr, flush=True),
+                              on_start=on_start, on_end=on_end)
+
     if getattr(args, "preview", False):
-        from jobs.preview import PreviewOptions, PreviewRun, attach_to_recorder
+        from jobs.preview import PreviewOptions, recorded_with_preview
 
         if "height" in body and getattr(args, "height", None) is None:
             args.height = body["height"]
-        preview = PreviewRun(PreviewOptions.from_args(args))
-        print(json.dumps(preview.describe()), file=sys.stderr, flush=True)
-        hooks = attach_to_recorder(preview)
-    try:
-        report = record_session(args.spec, args.out, duration_s=args.duration, subject=args.subject,
-                                meta=key_values(args.meta, "--meta"), body=body, chair=args.chair,
-                                on_status=lambda line: print(line, file=sys.stderr, flush=True),
-                                on_start=hooks[0] if hooks else None, on_end=hooks[1] if hooks else None)
-    finally:
-        if preview is not None:
-            preview.close()
-    if preview is not None:
-        report["preview"] = preview.summary()
+        report = recorded_with_preview(PreviewOptions.from_args(args), record)
+    else:
+        report = record()
     print(json.dumps(report, indent=2))
     return 1 if report.get("failure") else 0
