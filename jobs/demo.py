@@ -89,46 +89,48 @@ def record_demo(streams_dir: Path, out: Path, *, preview_rrd: Path | None = None
             specs.append(f"{spec.kind}@serial://{pty.path}?baud={kind.codec().DEFAULT_BAUD}#{spec.kind}")
         else:
             specs.append(f"{spec.kind}@hidreplay://{path.resolve()}#{spec.kind}")
-    result: dict = {}
-    stop = threading.Event()
-    preview = hooks = None
-    if preview_rrd is not None:
-        from jobs.preview import PreviewOptions, PreviewRun, attach_to_recorder
+    def run_recording(on_start=None, on_end=None) -> dict:
+        """The recorder in its thread while the players play; returns record_session's summary."""
+        result: dict = {}
+        stop = threading.Event()
 
-        preview = PreviewRun(PreviewOptions(save=preview_rrd), application="couch-mocap demo")
-        hooks = attach_to_recorder(preview)
+        def record() -> None:
+            result["summary"] = record_session(specs, out, duration_s=DURATION_S + RECORD_MARGIN_S,
+                                               subject="demo", meta={"source": "data/streams"}, stop=stop,
+                                               on_start=on_start, on_end=on_end)
 
-    def record() -> None:
-        result["summary"] = record_session(specs, out, duration_s=DURATION_S + RECORD_MARGIN_S,
-                                           subject="demo", meta={"source": "data/streams"}, stop=stop,
-                                           on_start=hooks[0] if hooks else None, on_end=hooks[1] if hooks else None)
+        recorder = threading.Thread(target=record, name="demo-recorder")
+        recorder.start()
+        try:
+            time.sleep(STARTUP_S)
+            for pty in ptys:
+                pty.start()
+            threads = [threading.Thread(target=replay_udp, args=(records, "127.0.0.1", port), daemon=True)
+                       for records, port in senders]
+            for thread in threads:
+                thread.start()
+            for thread in threads:
+                thread.join()
+            recorder.join()
+        finally:
+            stop.set()
+            for pty in ptys:
+                pty.close()
+        return result["summary"]
 
-    recorder = threading.Thread(target=record, name="demo-recorder")
-    recorder.start()
-    try:
-        time.sleep(STARTUP_S)
-        for pty in ptys:
-            pty.start()
-        threads = [threading.Thread(target=replay_udp, args=(records, "127.0.0.1", port), daemon=True)
-                   for records, port in senders]
-        for thread in threads:
-            thread.start()
-        for thread in threads:
-            thread.join()
-        recorder.join()
-    finally:
-        stop.set()
-        for pty in ptys:
-            pty.close()
-        if preview is not None:
-            preview.close()
-    summary = result["summary"]
+    if preview_rrd is None:
+        summary = run_recording()
+    else:
+        from jobs.preview import PreviewOptions, recorded_with_preview
+
+        summary = recorded_with_preview(PreviewOptions(save=preview_rrd), run_recording,
+                                        application="couch-mocap demo")
     devices = {name: _device_report(info, expected.get(name)) for name, info in summary["devices"].items()}
     report = {"session": str(out), "duration_s": summary["duration_s"], "devices": devices,
               "all_samples_recorded": all(d["sent"] == d["recorded"] for d in devices.values()),
               "recovered": summary["recovered"], "problems": summary["problems"]}
-    if preview is not None:
-        report["preview"] = preview.summary()
+    if "preview" in summary:
+        report["preview"] = summary["preview"]
     return report
 
 

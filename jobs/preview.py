@@ -174,11 +174,11 @@ def attach_to_recorder(run: PreviewRun):
 
 
 def recorded_with_preview(options: PreviewOptions, record: Callable[[Callable, Callable], dict], *,
-                          recording_to: Path | None = None) -> dict:
+                          recording_to: Path | None = None, application: str = "couch-mocap preview") -> dict:
     """`record --preview` and `preview KIND@URL...`: ``record(on_start, on_end)`` runs record_session with the
     preview's hooks; the view is flushed, kept served at a terminal (hold_web_view) and closed, and the
     preview's summary goes into the returned report under "preview"."""
-    preview = PreviewRun(options)
+    preview = PreviewRun(options, application=application)
     extra = {} if recording_to is None else {"recording_to": str(recording_to)}
     print(json.dumps({**preview.describe(), **extra}), file=sys.stderr, flush=True)
     start, stop = attach_to_recorder(preview)
