@@ -356,6 +356,7 @@ def fuse(imu: Motion, fits, options: FuseOptions = FuseOptions(), *, skeleton: S
         out_local, out_trans, frame_s = smoother.run(problem, flags, feet, progress=progress)
         solve_stats = smoother.stats.to_json()
         solve_stats["per_frame_ms"] = _summary(np.asarray(frame_s) * 1000.0)
+        solve_stats["flag_dropouts_bridged"] = smoother.dropouts_bridged
         targets_used = smoother.targets_used
     else:
         done = [0]

@@ -82,6 +82,12 @@ BANDED_MIN_FRAMES = 64  # below this (the online smoother's windows) the per-fra
 # the contact detector's own speed for leaving contact (a planted foot sliding while turning or sitting
 # down stays below it, body.contacts.ContactSettings)
 MAX_CONTACT_SPEED_M_S = ContactSettings().off_speed_m_s
+# A flag that drops for at most this long while its foot point stays still is the same plant: inertial
+# contact flags flicker for a few frames (the input simulator flips 0.03-0.15 s runs), and each half of a
+# split run got its own mean target, a step of a centimetre or more in a foot that never moved.
+MAX_FLAG_DROPOUT_S = 0.2
+# "Still" across such a dropout: the contact detector's speed for entering contact (a stance foot).
+STILL_FOOT_SPEED_M_S = ContactSettings().on_speed_m_s
 _TREE = {np.dtype(np.float64): (_ANCESTOR_MATRIX, _DESCENDANT_MATRIX),
          np.dtype(CG_DTYPE): (_ANCESTOR_MATRIX.astype(CG_DTYPE), _DESCENDANT_MATRIX.astype(CG_DTYPE))}
 
@@ -982,19 +988,46 @@ class ContactTargetStats:
     runs_rejected_length: int  # a flag that never changes says nothing
     frames_targeted: int
     runs_rejected_speed: int = 0  # the foot travelled faster than a planted one can: a wrong flag
+    dropouts_bridged: int = 0  # short flag dropouts of a still foot, joined into the plant around them
 
     def to_json(self) -> dict:
         return dict(self.__dict__)
 
 
+def bridge_flag_dropouts(flags: np.ndarray, points: np.ndarray, time: np.ndarray, *,
+                         max_gap_s: float = MAX_FLAG_DROPOUT_S,
+                         still_speed_m_s: float = STILL_FOOT_SPEED_M_S) -> tuple[np.ndarray, int]:
+    """One foot point's flags (T,) with each dropout of at most max_gap_s between two contact runs set
+    on, where the point (T, 3) stays still across it: no frame from the last planted one before to the
+    first after moves faster than still_speed_m_s (run_speeds over that span). Returns (flags, dropouts
+    bridged). A foot that lifts and comes down again, however quickly, moves faster than that and keeps
+    its two runs."""
+    from fusion.metrics import contact_runs
+
+    out = np.array(flags, bool)
+    time = np.asarray(time, np.float64)
+    bridged = 0
+    runs = contact_runs(out)
+    for (_, stop), (start, _) in zip(runs[:-1], runs[1:]):
+        if time[start] - time[stop - 1] > max_gap_s + 1e-9:
+            continue
+        if np.all(run_speeds(points[stop - 1:start + 1], time[stop - 1:start + 1]) <= still_speed_m_s):
+            out[stop:start] = True
+            bridged += 1
+    return out, bridged
+
+
 def contact_targets(feet: np.ndarray, contacts: np.ndarray, time: np.ndarray, *, max_spread_m: float = 0.15,
                     max_speed_m_s: float = MAX_CONTACT_SPEED_M_S,
-                    max_run_fraction: float | None = None) -> tuple[np.ndarray, np.ndarray, ContactTargetStats]:
+                    max_run_fraction: float | None = None,
+                    max_dropout_s: float = MAX_FLAG_DROPOUT_S) -> tuple[np.ndarray, np.ndarray, ContactTargetStats]:
     """Eq. 2's targets: each contact run's mean foot-joint position. feet (T, 4, 3) m, contacts (T, 4) bool.
 
-    Returns targets (T, 4, 3) (NaN off contact), mask (T, 4), stats. A run whose points spread more than
-    max_spread_m from their mean, or that move faster than max_speed_m_s (run_speeds) on most of its frames,
-    is a flag that stayed on while the foot moved: it is not used, it is counted instead. The speed catches the
+    Returns targets (T, 4, 3) (NaN off contact), mask (T, 4), stats. Flag dropouts of a still foot of at
+    most max_dropout_s are joined into the run around them first (bridge_flag_dropouts; 0 joins none).
+    A run whose points spread more than max_spread_m from their mean, or that move faster than
+    max_speed_m_s (run_speeds) on most of its frames, is a flag that stayed on while the foot moved: it is
+    not used, it is counted instead. The speed catches the
     short wrong flags that the spread lets through: a foot lifting into a step travels 5-10 cm in a
     tenth of a second, no more than a planted heel rolls over a whole stance, and pinning it to its mean
     drags the whole body after it (centimetres on every joint while the flag lasts). A run over the whole
@@ -1008,9 +1041,13 @@ def contact_targets(feet: np.ndarray, contacts: np.ndarray, time: np.ndarray, *,
     targets = np.full(feet.shape, np.nan)
     mask = np.zeros(contacts.shape, bool)
     time = np.asarray(time, np.float64)
-    runs = used = spread = length = fast = 0
+    runs = used = spread = length = fast = bridged = 0
     for k in range(contacts.shape[1]):
-        for a, b in contact_runs(contacts[:, k]):
+        flags = contacts[:, k]
+        if max_dropout_s > 0:
+            flags, joined = bridge_flag_dropouts(flags, feet[:, k], time, max_gap_s=max_dropout_s)
+            bridged += joined
+        for a, b in contact_runs(flags):
             runs += 1
             pts = feet[a:b, k]
             if max_run_fraction is not None and (b - a) > max_run_fraction * t and t > 10:
@@ -1026,7 +1063,7 @@ def contact_targets(feet: np.ndarray, contacts: np.ndarray, time: np.ndarray, *,
             used += 1
             targets[a:b, k] = mean
             mask[a:b, k] = True
-    return targets, mask, ContactTargetStats(runs, used, spread, length, int(mask.sum()), fast)
+    return targets, mask, ContactTargetStats(runs, used, spread, length, int(mask.sum()), fast, bridged)
 
 
 def speed_window_frames(dt: float) -> int:
@@ -1115,13 +1152,16 @@ class FixedLagSmoother:
     from its observation carrying the previous frame's correction. Eq. 2 targets are causal: a contact
     run's target is the running mean of its foot positions from the onset up to the newest frame, and a run
     is dropped while it fails contact_targets' tests on the frames seen so far (the spread: for good; the
-    speed, measured backwards over speed_window_frames: while most of its frames so far are fast).
+    speed, measured backwards over speed_window_frames: while most of its frames so far are fast). A flag
+    dropout is held open while the foot stays still, for up to max_dropout_s (bridge_flag_dropouts): a flag
+    back on within it continues the run, its target the mean over both parts and the dropout's frames.
     ``stream()`` gives the incremental form (one frame in, the frames that became final out); ``run()``
     streams a recorded Problem through it."""
 
     def __init__(self, offsets: np.ndarray, dt: float, *, weights: SmoothingWeights = SmoothingWeights(),
                  lag_frames: int = 6, history_frames: int | None = None, cg_iterations: int = 3,
-                 max_spread_m: float = 0.15, max_speed_m_s: float = MAX_CONTACT_SPEED_M_S):
+                 max_spread_m: float = 0.15, max_speed_m_s: float = MAX_CONTACT_SPEED_M_S,
+                 max_dropout_s: float = MAX_FLAG_DROPOUT_S):
         if lag_frames < 1:
             raise UsageError(f"the lag must be at least one frame, not {lag_frames}")
         self.offsets = np.asarray(offsets, np.float64)
@@ -1138,8 +1178,10 @@ class FixedLagSmoother:
         self.settings = SolverSettings(gn_iterations=1, cg_iterations=cg_iterations)
         self.max_spread_m = max_spread_m
         self.max_speed_m_s = max_speed_m_s
+        self.max_dropout_s = float(max_dropout_s)
         self.stats = SolveStats(windows=0)
         self.targets_used: np.ndarray | None = None
+        self.dropouts_bridged = 0  # by the last run()
 
     def stream(self) -> OnlineSmoothing:
         """A new online smoothing with this smoother's settings, fed one frame at a time (OnlineSmoothing)."""
@@ -1185,6 +1227,7 @@ class FixedLagSmoother:
         self.stats.gn_steps += online.stats.gn_steps
         self.stats.cg_steps += online.stats.cg_steps
         self.targets_used = used
+        self.dropouts_bridged = online.dropouts_bridged
         return out_local, out_trans, per_frame
 
 
@@ -1228,6 +1271,10 @@ class OnlineSmoothing:
         self._rejected = [False] * contacts
         self._fast = [0] * contacts
         self._timed = [0] * contacts
+        # a flag dropout being held open (FixedLagSmoother docstring): its first frame (-1: none), its feet's sum
+        self._gap_start = [-1] * contacts
+        self._gap_sum = [[0.0, 0.0, 0.0] for _ in range(contacts)]
+        self.dropouts_bridged = 0
         self._speed_span = speed_window_frames(smoother.dt)
         # the newest speed_span + 1 frames' feet (4 x 3 floats each), by frame % length
         self._feet: list[list[list[float]]] = [[]] * (self._speed_span + 1)
@@ -1328,13 +1375,22 @@ class OnlineSmoothing:
         first = self._frames - self._count  # the window's oldest frame
         hi = self._index(n) + 1
         for k, on in enumerate(frame.contacts.tolist()):
+            foot = feet[k]
             if not on:
-                self._run_start[k] = -1
+                self._hold_dropout(n, k, foot)
                 continue
+            if self._run_start[k] >= 0 and self._gap_start[k] >= 0:  # a dropout ends
+                if self._still(n, k, foot, self._gap_start[k] - 1):
+                    for a in range(3):
+                        self._run_sum[k][a] += self._gap_sum[k][a]
+                    self.dropouts_bridged += 1
+                else:
+                    self._run_start[k] = -1
+                self._gap_start[k] = -1
             if self._run_start[k] < 0:
                 self._run_start[k], self._run_sum[k], self._rejected[k], self._fast[k], self._timed[k] = \
                     n, [0.0, 0.0, 0.0], False, 0, 0
-            foot, total = feet[k], self._run_sum[k]
+            total = self._run_sum[k]
             for a in range(3):
                 total[a] += foot[a]
             frames = n - self._run_start[k] + 1
@@ -1352,6 +1408,31 @@ class OnlineSmoothing:
             else:
                 self._foot[:, lo:hi, k] = np.array(mean)[:, None]
                 self._foot_w[lo:hi, k] = 1.0
+
+    def _hold_dropout(self, n: int, k: int, foot: list[float]) -> None:
+        """A frame with contact k's flag off. Right after a run it may be a dropout (bridge_flag_dropouts,
+        causally): the run is kept open while the foot stays still and a flag back on could still come within
+        max_dropout_s; its frames are summed apart, and join the run (and its targets, where still in the
+        window) only when the flag comes back. Otherwise the run ends."""
+        s = self._smoother
+        if self._run_start[k] < 0:
+            return
+        if self._gap_start[k] < 0:
+            self._gap_start[k], self._gap_sum[k] = n, [0.0, 0.0, 0.0]
+        for a in range(3):
+            self._gap_sum[k][a] += foot[a]
+        resumable = (n + 1 - (self._gap_start[k] - 1)) * s.dt <= s.max_dropout_s + 1e-9
+        if not (resumable and self._still(n, k, foot, self._gap_start[k] - 1)):
+            self._run_start[k] = self._gap_start[k] = -1
+
+    def _still(self, n: int, k: int, foot: list[float], since: int) -> bool:
+        """Whether foot point k at frame n has moved no faster than STILL_FOOT_SPEED_M_S, measured back
+        over the speed window (not before frame ``since``)."""
+        back = max(since, n - self._speed_span)
+        if n <= back:
+            return True
+        before = self._feet[back % len(self._feet)][k]
+        return math.dist(foot, before) <= STILL_FOOT_SPEED_M_S * (n - back) * self._smoother.dt
 
     def _frame(self, frame: int) -> SmoothedFrame:
         """A frame of the window as it stands, copied out of the buffers."""

@@ -200,6 +200,58 @@ def test_a_contact_on_for_the_whole_take_is_a_person_standing_still_and_is_used(
     assert not mask.any() and stats.runs_rejected_length == 1
 
 
+def planted_foot_with_a_dropout(lift_cm: float = 0.0, gap: tuple[int, int] = (60, 65)):
+    """200 frames of one foot point planted at the origin with a 3 mm creep, its flag on over 20..140 but
+    off over ``gap``; during the gap the point rises by lift_cm and comes back (a foot tap) or stays put."""
+    frames = 200
+    feet = np.zeros((frames, 4, 3))
+    feet[:, 0, 0] = np.linspace(0.0, 0.003, frames)
+    a, b = gap
+    feet[a - 1:b + 1, 0, 2] = 0.01 * lift_cm * np.sin(np.linspace(0.0, np.pi, b - a + 2))
+    contacts = np.zeros((frames, 4), bool)
+    contacts[20:140, 0] = True
+    contacts[a:b, 0] = False
+    return feet, contacts, np.arange(frames) / FPS
+
+
+def test_a_short_flag_dropout_of_a_still_foot_is_one_plant_with_one_target():
+    feet, contacts, time = planted_foot_with_a_dropout()
+    targets, mask, stats = S.contact_targets(feet, contacts, time)
+    assert mask[20:140, 0].all() and not mask[:20, 0].any() and not mask[140:, 0].any()
+    assert np.allclose(targets[20:140, 0], feet[20:140, 0].mean(0))  # the dropout's frames in the mean
+    assert (stats.runs, stats.runs_used, stats.dropouts_bridged) == (1, 1, 1)
+    # without the bridge: two runs, two targets a step apart, the dropout free
+    targets, mask, stats = S.contact_targets(feet, contacts, time, max_dropout_s=0.0)
+    assert (stats.runs, stats.dropouts_bridged) == (2, 0) and not mask[60:65, 0].any()
+    assert abs(targets[59, 0, 0] - targets[65, 0, 0]) > 5e-4
+
+
+def test_a_foot_that_lifts_during_a_dropout_or_stays_off_too_long_keeps_two_runs():
+    # a 3 cm tap over 5 frames (about 0.4 m/s): the foot left the floor, the two plants are apart
+    feet, contacts, time = planted_foot_with_a_dropout(lift_cm=3.0)
+    _, mask, stats = S.contact_targets(feet, contacts, time)
+    assert (stats.runs, stats.dropouts_bridged) == (2, 0) and not mask[60:65, 0].any()
+    # still, but off for 0.25 s: longer than a flicker
+    feet, contacts, time = planted_foot_with_a_dropout(gap=(60, 75))
+    _, mask, stats = S.contact_targets(feet, contacts, time)
+    assert (stats.runs, stats.dropouts_bridged) == (2, 0) and not mask[60:75, 0].any()
+
+
+def test_the_online_smoother_bridges_a_dropout_causally_as_the_offline_targets_do():
+    frames = 200
+    pose = smooth_pose(frames, seed=4, amplitude=0.05)
+    problem = problem_for(pose_to_matrices(pose), walk_trans(frames))
+    for lift_cm, bridged in ((0.0, 1), (3.0, 0)):
+        feet, contacts, _ = planted_foot_with_a_dropout(lift_cm=lift_cm)
+        smoother = S.FixedLagSmoother(SKELETON.offsets, 1 / FPS, lag_frames=6)
+        smoother.run(problem, contacts, feet)
+        used = smoother.targets_used[:, 0]
+        assert smoother.dropouts_bridged == bridged
+        # the lag (6 frames) still holds the 5 dropout frames when the flag comes back: all targeted
+        assert used[20:140].all() if bridged else (used[20:60].all() and not used[60:65].any())
+        assert not used[:20].any() and not used[140:].any()
+
+
 def test_bad_problems_are_refused_with_the_array_named():
     frames = 10
     rot = pose_to_matrices(smooth_pose(frames))
