@@ -28,6 +28,12 @@ HARD_ITERATIONS = 5  # of ``iterations``: the last ones drop the outliers (zero 
 LOSSES = ("huber", "l2")
 CONVERGED = 1e-9  # IRLS stops when no matrix entry or translation (m) moves more than this
 MIN_WINDOW_POINTS = 12  # a drift window needs this many observations (half a body in one frame)
+# The drift track's slopes are shrunk by var / (var + this), var (s^2) the spread of the window centres
+# under the smoothing kernel: at a take's ends the kernel is one-sided, the fitted slope carried the last
+# windows' noise out to the last frames (the first or last 10 frames at 1.6-1.8x the take's median error).
+# Chosen on benchmarks/fusion.py's choosing half (procedural 30 s and CMU 14_27 default, seeds 0-2; 0, 4,
+# 16, 32, 64 and 128 s^2 tried): the lowest mean joint error offline, 16.
+DRIFT_SLOPE_RIDGE_S2 = 16.0
 
 
 # ---- the transform --------------------------------------------------------------------------------
@@ -274,10 +280,13 @@ class DriftTrack:
                 "translation_m_max": float(np.linalg.norm(self.translation, axis=1).max())}
 
 
-def _local_linear(t: np.ndarray, x: np.ndarray, w: np.ndarray, at: np.ndarray, sigma: float, min_spread: float) -> np.ndarray:
+def _local_linear(t: np.ndarray, x: np.ndarray, w: np.ndarray, at: np.ndarray, sigma: float, min_spread: float,
+                  slope_ridge: float = 0.0) -> np.ndarray:
     """Gaussian-weighted local linear regression of x (K, D) over t (K,) with weights w, at times
     ``at``; local constant where the weighted times spread less than ``min_spread`` (no slope to fit).
-    Unbiased for a linear trend, also at the ends (a plain Gaussian average is not)."""
+    Unbiased for a linear trend, also at the ends (a plain Gaussian average is not), with slope_ridge
+    0; slope_ridge (units of t squared) shrinks each slope by var / (var + slope_ridge), var the weighted
+    spread of the times: little inside a long take, most where the kernel is one-sided and short."""
     k = w[None, :] * np.exp(-0.5 * ((at[:, None] - t[None, :]) / sigma) ** 2)  # (A, K)
     total = k.sum(axis=1, keepdims=True)
     k = k / np.where(total > 0, total, 1.0)
@@ -286,12 +295,13 @@ def _local_linear(t: np.ndarray, x: np.ndarray, w: np.ndarray, at: np.ndarray, s
     var = np.sum(k * dt * dt, axis=1)
     xm = k @ x  # (A, D)
     cov = np.einsum("ak,akd->ad", k * dt, x[None, :, :] - xm[:, None, :])
-    slope = np.where((var > min_spread ** 2)[:, None], cov / np.maximum(var, 1e-300)[:, None], 0.0)
+    slope = np.where((var > min_spread ** 2)[:, None], cov / np.maximum(var + slope_ridge, 1e-300)[:, None], 0.0)
     return xm + slope * (at - tm)[:, None]
 
 
 def estimate_drift(time, source_points, target_points, weights, *, base: RigidTransform, window_s: float = 4.0,
-                   time_constant_s: float = 20.0, scale_m: float = 0.05) -> DriftTrack:
+                   time_constant_s: float = 20.0, scale_m: float = 0.05,
+                   slope_ridge_s2: float = DRIFT_SLOPE_RIDGE_S2) -> DriftTrack:
     """The slow heading and position drift of the inertial system after the global alignment ``base``.
 
     time (T,) s; source_points (T, N, 3) inertial joints (mapped by ``base`` here), target_points
@@ -302,7 +312,9 @@ def estimate_drift(time, source_points, target_points, weights, *, base: RigidTr
     inlier count: time_constant_s is the Gaussian's standard deviation, so heading and position
     changes slower than about time_constant_s are followed and faster ones (a bad fit, jitter) are
     averaged away. Windows without enough points count zero and take their neighbours' values.
-    Knots are the window centres. InputError when no window has enough observations.
+    The local slopes (drift rates) are shrunk by slope_ridge_s2 (_local_linear): a prior that the
+    drift rate is small, which matters at a take's ends. Knots are the window centres. InputError when no
+    window has enough observations.
     """
     t = np.asarray(time, dtype=np.float64)
     src = np.asarray(source_points, dtype=np.float64)
@@ -342,5 +354,6 @@ def estimate_drift(time, source_points, target_points, weights, *, base: RigidTr
     good = votes > 0
     yaw[good] = np.unwrap(yaw[good])
     values = np.column_stack([yaw, trans])
-    smooth = _local_linear(centres[good], values[good], votes[good], centres, time_constant_s, window_s)
+    smooth = _local_linear(centres[good], values[good], votes[good], centres, time_constant_s, window_s,
+                           slope_ridge=slope_ridge_s2)
     return DriftTrack(centres, smooth[:, 0], smooth[:, 1:])

@@ -171,6 +171,24 @@ def test_drift_of_5_deg_and_2_cm_per_minute_is_recovered_at_the_middle():
     assert np.linalg.norm(tr[0] - [0.05, -0.025, 0.0]) < 0.01
 
 
+def test_the_drift_rate_prior_steadies_the_track_at_a_takes_ends_and_leaves_its_middle():
+    # 30 s takes with the fuse's 8 s time constant: at the first and last frame the kernel is one-sided,
+    # and a plain local linear fit carries the last windows' noise out along its slope
+    ends = {0.0: [], None: []}
+    middles = {0.0: [], None: []}
+    for seed in range(8):
+        t, source, target, weights, base, _, shift = drifting_take(seed=seed, minutes=0.5)
+        for ridge in ends:
+            kw = {} if ridge is None else {"slope_ridge_s2": ridge}
+            _, trans = estimate_drift(t, source, target, weights, base=base, time_constant_s=8.0,
+                                      **kw).at(t[[0, -1, t.size // 2]])
+            ends[ridge] += [np.linalg.norm(trans[0] - shift[0]), np.linalg.norm(trans[1] - shift[-1])]
+            middles[ridge].append(np.linalg.norm(trans[2] - shift[t.size // 2]))
+    rms = {k: float(np.sqrt(np.mean(np.square(v)))) for k, v in ends.items()}
+    assert rms[None] < 0.9 * rms[0.0]  # 0.99 against 1.25 cm
+    assert np.sqrt(np.mean(np.square(middles[None]))) < 1.05 * np.sqrt(np.mean(np.square(middles[0.0])))
+
+
 def test_drift_windows_without_observations_take_their_neighbours_values():
     t, source, target, weights, base, *_ = drifting_take(seed=7, minutes=3.0, gap=(80.0, 100.0))
     track = estimate_drift(t, source, target, weights, base=base)
