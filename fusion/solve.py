@@ -989,6 +989,7 @@ class ContactTargetStats:
     frames_targeted: int
     runs_rejected_speed: int = 0  # the foot travelled faster than a planted one can: a wrong flag
     dropouts_bridged: int = 0  # short flag dropouts of a still foot, joined into the plant around them
+    edge_frames_added: int = 0  # frames of a still foot just before a flag came on or after it went off
 
     def to_json(self) -> dict:
         return dict(self.__dict__)
@@ -1017,10 +1018,46 @@ def bridge_flag_dropouts(flags: np.ndarray, points: np.ndarray, time: np.ndarray
     return out, bridged
 
 
+def extend_flag_edges(flags: np.ndarray, points: np.ndarray, time: np.ndarray, *,
+                      max_s: float = MAX_FLAG_DROPOUT_S, still_speed_m_s: float = STILL_FOOT_SPEED_M_S,
+                      max_move_m: float = 0.01) -> tuple[np.ndarray, int]:
+    """One foot point's flags (T,) with each contact run grown by up to max_s at either end over the frames
+    where the point (T, 3) is already (or still) planted: slower than still_speed_m_s (run_speeds over the
+    take) and within max_move_m of the run's first (last) point. A flag that comes on late or goes off
+    early leaves the planted foot free on those frames, and it lands or leaves a centimetre off its
+    target. Returns (flags, frames added); a run never grows into its neighbour."""
+    from fusion.metrics import contact_runs
+
+    out = np.array(flags, bool)
+    time = np.asarray(time, np.float64)
+    if out.size < 2:
+        return out, 0
+    speed = run_speeds(points, time)
+    still = speed <= still_speed_m_s
+    added = 0
+    for a, b in contact_runs(out):
+        i = a - 1
+        while i >= 0 and not out[i] and still[i] and time[a] - time[i] <= max_s + 1e-9 \
+                and np.linalg.norm(points[i] - points[a]) <= max_move_m:
+            out[i] = True
+            added += 1
+            i -= 1
+        i = b
+        while i < out.size and not out[i] and still[i] and time[i] - time[b - 1] <= max_s + 1e-9 \
+                and np.linalg.norm(points[i] - points[b - 1]) <= max_move_m:
+            if i + 1 < out.size and out[i + 1]:
+                break  # the next run begins: the dropout rule joins them, or not
+            out[i] = True
+            added += 1
+            i += 1
+    return out, added
+
+
 def contact_targets(feet: np.ndarray, contacts: np.ndarray, time: np.ndarray, *, max_spread_m: float = 0.15,
                     max_speed_m_s: float = MAX_CONTACT_SPEED_M_S,
                     max_run_fraction: float | None = None,
-                    max_dropout_s: float = MAX_FLAG_DROPOUT_S) -> tuple[np.ndarray, np.ndarray, ContactTargetStats]:
+                    max_dropout_s: float = MAX_FLAG_DROPOUT_S,
+                    max_edge_s: float = MAX_FLAG_DROPOUT_S) -> tuple[np.ndarray, np.ndarray, ContactTargetStats]:
     """Eq. 2's targets: each contact run's mean foot-joint position. feet (T, 4, 3) m, contacts (T, 4) bool.
 
     Returns targets (T, 4, 3) (NaN off contact), mask (T, 4), stats. Flag dropouts of a still foot of at
@@ -1041,12 +1078,15 @@ def contact_targets(feet: np.ndarray, contacts: np.ndarray, time: np.ndarray, *,
     targets = np.full(feet.shape, np.nan)
     mask = np.zeros(contacts.shape, bool)
     time = np.asarray(time, np.float64)
-    runs = used = spread = length = fast = bridged = 0
+    runs = used = spread = length = fast = bridged = edge_frames = 0
     for k in range(contacts.shape[1]):
         flags = contacts[:, k]
         if max_dropout_s > 0:
             flags, joined = bridge_flag_dropouts(flags, feet[:, k], time, max_gap_s=max_dropout_s)
             bridged += joined
+        if max_edge_s > 0:
+            flags, grown = extend_flag_edges(flags, feet[:, k], time, max_s=max_edge_s)
+            edge_frames += grown
         for a, b in contact_runs(flags):
             runs += 1
             pts = feet[a:b, k]
@@ -1063,7 +1103,7 @@ def contact_targets(feet: np.ndarray, contacts: np.ndarray, time: np.ndarray, *,
             used += 1
             targets[a:b, k] = mean
             mask[a:b, k] = True
-    return targets, mask, ContactTargetStats(runs, used, spread, length, int(mask.sum()), fast, bridged)
+    return targets, mask, ContactTargetStats(runs, used, spread, length, int(mask.sum()), fast, bridged, edge_frames)
 
 
 def speed_window_frames(dt: float) -> int:

@@ -321,7 +321,8 @@ def test_contact_targets_drop_a_run_whose_foot_travels_faster_than_a_planted_one
     contacts = np.zeros((time.size, 4), bool)
     contacts[30:90, 0] = True
     contacts[40:49, 1] = True
-    targets, mask, stats = contact_targets(feet, contacts, time)
+    # max_edge_s=0: the heel is still before its run, which extend_flag_edges would grow into
+    targets, mask, stats = contact_targets(feet, contacts, time, max_edge_s=0.0)
     assert mask[30:90, 0].all() and np.allclose(targets[30:90, 0], feet[30:90, 0].mean(0))
     assert not mask[:, 1].any()  # only 4 cm from its mean: the spread alone would have kept it
     assert (stats.runs_used, stats.runs_rejected_spread, stats.runs_rejected_speed) == (1, 0, 1)

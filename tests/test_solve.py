@@ -180,7 +180,8 @@ def test_contact_targets_are_run_means_and_bad_runs_are_counted_not_used():
     contacts = np.zeros((frames, 4), bool)
     contacts[50:100, 0] = True
     contacts[50:100, 1] = True
-    targets, mask, stats = S.contact_targets(feet, contacts, np.arange(frames) / FPS)
+    # max_edge_s=0: the creeping foot is still around its run, which extend_flag_edges would grow into
+    targets, mask, stats = S.contact_targets(feet, contacts, np.arange(frames) / FPS, max_edge_s=0.0)
     assert np.allclose(targets[50:100, 0, 0], feet[50:100, 0, 0].mean())
     assert mask[:, 0].sum() == 50 and not mask[:, 1].any()
     assert (stats.runs, stats.runs_used, stats.runs_rejected_spread, stats.runs_rejected_length) == (2, 1, 1, 0)
@@ -216,12 +217,13 @@ def planted_foot_with_a_dropout(lift_cm: float = 0.0, gap: tuple[int, int] = (60
 
 def test_a_short_flag_dropout_of_a_still_foot_is_one_plant_with_one_target():
     feet, contacts, time = planted_foot_with_a_dropout()
-    targets, mask, stats = S.contact_targets(feet, contacts, time)
+    # (the run's ends are left as flagged here: extend_flag_edges has its own tests)
+    targets, mask, stats = S.contact_targets(feet, contacts, time, max_edge_s=0.0)
     assert mask[20:140, 0].all() and not mask[:20, 0].any() and not mask[140:, 0].any()
     assert np.allclose(targets[20:140, 0], feet[20:140, 0].mean(0))  # the dropout's frames in the mean
     assert (stats.runs, stats.runs_used, stats.dropouts_bridged) == (1, 1, 1)
     # without the bridge: two runs, two targets a step apart, the dropout free
-    targets, mask, stats = S.contact_targets(feet, contacts, time, max_dropout_s=0.0)
+    targets, mask, stats = S.contact_targets(feet, contacts, time, max_dropout_s=0.0, max_edge_s=0.0)
     assert (stats.runs, stats.dropouts_bridged) == (2, 0) and not mask[60:65, 0].any()
     assert abs(targets[59, 0, 0] - targets[65, 0, 0]) > 5e-4
 
@@ -229,12 +231,47 @@ def test_a_short_flag_dropout_of_a_still_foot_is_one_plant_with_one_target():
 def test_a_foot_that_lifts_during_a_dropout_or_stays_off_too_long_keeps_two_runs():
     # a 3 cm tap over 5 frames (about 0.4 m/s): the foot left the floor, the two plants are apart
     feet, contacts, time = planted_foot_with_a_dropout(lift_cm=3.0)
-    _, mask, stats = S.contact_targets(feet, contacts, time)
+    _, mask, stats = S.contact_targets(feet, contacts, time, max_edge_s=0.0)
     assert (stats.runs, stats.dropouts_bridged) == (2, 0) and not mask[60:65, 0].any()
     # still, but off for 0.25 s: longer than a flicker
     feet, contacts, time = planted_foot_with_a_dropout(gap=(60, 75))
-    _, mask, stats = S.contact_targets(feet, contacts, time)
+    _, mask, stats = S.contact_targets(feet, contacts, time, max_edge_s=0.0)
     assert (stats.runs, stats.dropouts_bridged) == (2, 0) and not mask[60:75, 0].any()
+
+
+def test_a_flag_that_comes_on_late_over_a_still_foot_is_grown_back_but_not_over_the_landing():
+    frames = 200
+    t = np.arange(frames) / FPS
+    point = np.zeros((frames, 3))
+    point[:80, 0] = 0.6 * (t[:80] - t[80])  # swinging in at 0.6 m/s, planted from frame 80 on
+    flags = np.zeros(frames, bool)
+    flags[88:150] = True  # the flag comes on 8 frames late and goes off at 150 while the foot stays
+    grown, added = S.extend_flag_edges(flags, point, t)
+    # back to the landing (within half the speed window, whose centred speed still sees the swing), not into it
+    assert grown[83:150].all() and not grown[:80].any()
+    assert grown[150:150 + 12].all() and not grown[150 + 13:].any()  # forward by at most 0.2 s
+    assert added == int(grown.sum()) - 62
+    # the targets of the grown run hold the landing frames too
+    feet = np.zeros((frames, 4, 3))
+    feet[:, 1] = point
+    contacts = np.zeros((frames, 4), bool)
+    contacts[:, 1] = flags
+    _, mask, stats = S.contact_targets(feet, contacts, t)
+    assert mask[83:150, 1].all() and stats.edge_frames_added == added
+    _, mask, _ = S.contact_targets(feet, contacts, t, max_edge_s=0.0)
+    assert not mask[80:88, 1].any()
+
+
+def test_a_grown_run_stops_where_the_next_run_of_its_foot_begins():
+    frames = 100
+    t = np.arange(frames) / FPS
+    flags = np.zeros(frames, bool)
+    flags[10:40] = True
+    flags[45:90] = True
+    point = np.zeros((frames, 3))
+    point[40:45, 2] = 0.05  # lifted between the runs: no dropout to bridge, and no frame to grow over
+    grown, added = S.extend_flag_edges(flags, point, t)
+    assert not grown[40:45].any() and added == 10 + 10  # the outer ends only, 10 frames each by the speed
 
 
 def test_the_online_smoother_bridges_a_dropout_causally_as_the_offline_targets_do():
