@@ -152,6 +152,11 @@ def test_the_local_cluster_listens_on_loopback_only(cluster):
 
 
 def test_results_come_back_in_task_order_while_on_result_sees_them_as_they_end(cluster, tmp_path):
+    # both worker processes up first: on a loaded machine the second one started after the first had run
+    # every task, and the tasks ran one at a time for that reason alone (seen once in a fresh-clone run)
+    warm = tmp_path / "warm-up"
+    warm.mkdir()
+    RayEngine(workers=CPUS).run(_tasks(warm, CPUS, sleep=[0.5] * CPUS), worker=logging_worker)
     tasks = _tasks(tmp_path, 5, sleep=[1.2, 0.0, 0.0, 0.0, 0.0])
     ended = []
     results = RayEngine(workers=CPUS).run(tasks, worker=logging_worker, on_result=ended.append)
