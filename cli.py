@@ -220,6 +220,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--skeleton", metavar="SPEC", help="the body: height:1.75, mvnx or smpl:PATH (default: the inertial input's own)")
     p.add_argument("--fps", type=float, metavar="N", help="the output rate (default: the inertial rate)")
     p.add_argument("--full-rotation", action="store_true", help="align the inertial world with a full 3-D rotation, not yaw only")
+    p.add_argument("--feet-placed-by-fits", action="store_true",
+                   help="place each planted-foot target where the Kinect fits put the body over its contact run, not "
+                        "where the inertial pelvis does (for suits whose position wanders from step to step; README)")
     p.add_argument("--weight", action="append", default=[], metavar="NAME=VALUE",
                    help="an objective weight (rotation_data, position_data, foot_contact, rotation_smoothness, acceleration) "
                         "or merge weight (placement, limbs, chair_contact, ...); repeatable; defaults in the README")
@@ -420,6 +423,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--skeleton", metavar="SPEC", help="as for fuse")
     q.add_argument("--fps", type=float, metavar="N", help="as for fuse")
     q.add_argument("--full-rotation", action="store_true", help="as for fuse")
+    q.add_argument("--feet-placed-by-fits", action="store_true", help="as for fuse")
     q.add_argument("--weight", action="append", default=[], metavar="NAME=VALUE", help="as for fuse, repeatable")
     q.add_argument("--no-plots", action="store_true", help="as for fuse")
 

@@ -23,7 +23,11 @@ and angle), foot skating <= 0.5 cm, time offset within 5 ms, jitter within 10 % 
 Speed: offline fuse of 10 and 60 min at 60 Hz (sitting_motion, cycles repeated with variation;
 --quick: 1 and 5 min), target <= 60 s for 60 min on 2 cores and cost linear in length; online per
 frame p50/p99 ms from the online run (target p99 <= 2 ms).
-Usage: python benchmarks/fusion.py [--quick] [--duration 120] [--seed 0] [--no-speed]
+--pelvis-from-feet simulates a suit whose pelvis is carried from foot to foot through its noisy legs
+(sim.capture.InertialDefects.pelvis_from_feet) instead of the truth's own; --feet-placed-by-fits fuses
+with FuseOptions.feet_placed_by_fits.
+Usage: python benchmarks/fusion.py [--quick] [--duration 120] [--seed 0] [--no-speed] [--pelvis-from-feet]
+       [--feet-placed-by-fits]
 """
 from __future__ import annotations
 
@@ -50,7 +54,8 @@ import numpy as np  # noqa: E402
 from core.rotations import quat_from_axis_angle, quat_to_axis_angle  # noqa: E402
 from fusion import metrics  # noqa: E402
 from sim.capture import (  # noqa: E402
-    KinectDefects, SimulatedCapture, imu_in_scene, interpolate_motion, real_take, simulate_capture, sitting_motion,
+    InertialDefects, KinectDefects, SimulatedCapture, imu_in_scene, interpolate_motion, real_take, simulate_capture,
+    sitting_motion,
 )
 from body.motion import Motion  # noqa: E402
 from body.sampling import slerp  # noqa: E402
@@ -222,6 +227,14 @@ def one_euro_baseline(capture: SimulatedCapture, quick: bool) -> dict:
     return out
 
 
+# the command line's variant of the simulated suit and of the fusion (main)
+VARIANT = {"pelvis_from_feet": False, "feet_placed_by_fits": False}
+
+
+def _inertial() -> InertialDefects:
+    return InertialDefects(pelvis_from_feet=VARIANT["pelvis_from_feet"])
+
+
 def _fuse(capture: SimulatedCapture, online: bool):
     """(FuseResult, seconds, how the offset was found). Where the sync refuses (a take shorter than
     the overlap it needs), the fuse is run again with the true offset given, and that is said."""
@@ -230,7 +243,8 @@ def _fuse(capture: SimulatedCapture, online: bool):
 
     def run(offset_s):
         start = time.perf_counter()
-        result = fuse(capture.imu, capture.fits, FuseOptions(online=online, offset_s=offset_s),
+        result = fuse(capture.imu, capture.fits, FuseOptions(online=online, offset_s=offset_s,
+                                                             feet_placed_by_fits=VARIANT["feet_placed_by_fits"]),
                       skeleton=capture.skeleton, chair_poses=capture.chair_poses,
                       chair_points=capture.chair_mesh_points)
         return result, time.perf_counter() - start
@@ -380,7 +394,7 @@ def real_motions(quick: bool, seed: int, log) -> dict:
             label = f"{name} ({noise})"
             log(f"{label} ...")
             try:
-                capture = simulate_capture(motion, kinect=make(duration, rng), seed=seed, skeleton=skeleton)
+                capture = simulate_capture(motion, _inertial(), kinect=make(duration, rng), seed=seed, skeleton=skeleton)
                 out[label] = evaluate(capture, True, log)
             except Exception as exc:  # a failure is a result
                 out[label] = {"error": f"{type(exc).__name__}: {exc}"}
@@ -393,7 +407,11 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=None, help="seconds of sitting_motion (default 120, --quick 30)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-speed", action="store_true", help="skip the 10/60 min speed runs")
+    parser.add_argument("--pelvis-from-feet", action="store_true",
+                        help="a simulated suit whose pelvis is carried from foot to foot (module docstring)")
+    parser.add_argument("--feet-placed-by-fits", action="store_true", help="fuse with FuseOptions.feet_placed_by_fits")
     args = parser.parse_args()
+    VARIANT.update(pelvis_from_feet=args.pelvis_from_feet, feet_placed_by_fits=args.feet_placed_by_fits)
     duration = args.duration if args.duration is not None else (30.0 if args.quick else 120.0)
 
     def log(msg: str) -> None:
@@ -403,12 +421,12 @@ def main() -> None:
     name = f"sitting_motion {duration:g} s seed {args.seed}"
     log(f"{name}: simulating ...")
     truth = sitting_motion(duration, 60.0, seed=args.seed)
-    truths[name] = evaluate(simulate_capture(truth, seed=args.seed), args.quick, log)
+    truths[name] = evaluate(simulate_capture(truth, _inertial(), seed=args.seed), args.quick, log)
     if REAL_TAKE.is_file():
         log("real take ...")
         motion, skeleton = real_take(REAL_TAKE)
         try:
-            capture = simulate_capture(motion, kinect=REAL_TAKE_KINECT, seed=args.seed, skeleton=skeleton)
+            capture = simulate_capture(motion, _inertial(), kinect=REAL_TAKE_KINECT, seed=args.seed, skeleton=skeleton)
             truths["real take (xsens_upperbody_take.mvnx)"] = dict(evaluate(capture, args.quick, log),
                                                                   note="upper-body take: the legs follow the pelvis; "
                                                                   "Kinect occlusions shortened to 0.2-0.3 s")
@@ -417,7 +435,7 @@ def main() -> None:
     else:
         truths["real take"] = {"skipped": f"{REAL_TAKE} not found (the ../shared folder beside the project is absent)"}
     truths.update(real_motions(args.quick, args.seed, log))
-    result = {"benchmark": "fusion",
+    result = {"benchmark": "fusion", "variant": dict(VARIANT),
               "machine": f"{cpu_name()}, {os.cpu_count()} cores, "
                          f"Python {platform.python_version()}, {os.environ['OMP_NUM_THREADS']} BLAS threads",
               "truths": truths}

@@ -55,7 +55,9 @@ class FuseOptions:
     (the sensor-to-segment mounting error that a still-pose calibration leaves) and take it out.
     min_sync_confidence: an estimated offset below this confidence stops the fusion (InputError, so
     nothing is written on a guess); default fusion.sync.CONFIDENCE_THRESHOLD, calibrated on
-    benchmarks/sync.py."""
+    benchmarks/sync.py. feet_placed_by_fits: Eq. 2's targets moved, run by run, to where the Kinect torso
+    puts the body (placement_offsets); off, they stand where the inertial feet do. Offline only: online,
+    the causal running mean of a few noisy fits at a run's onset made it worse (README "Fusion")."""
 
     online: bool = False
     offset_s: float | None = None
@@ -74,6 +76,9 @@ class FuseOptions:
     chair_contact_threshold_m: float | None = None
     segment_offsets: bool = True
     min_sync_confidence: float | None = None
+    # off by default: on the benchmark's simulated suit, whose pelvis is the truth's, it costs 0.02-0.05 cm;
+    # with a pelvis carried from foot to foot it halves the error (README "Fusion")
+    feet_placed_by_fits: bool = False
 
 
 @dataclass(frozen=True)
@@ -131,6 +136,20 @@ def joint_positions(skeleton: Skeleton, local: np.ndarray, trans: np.ndarray) ->
     for a in range(0, local.shape[0], CHUNK_FRAMES):
         b = min(a + CHUNK_FRAMES, local.shape[0])
         out[a:b] = forward_kinematics(skeleton, local[a:b], trans[a:b]).positions
+    return out
+
+
+def placement_offsets(inertial_joints: np.ndarray, kinect_joints: np.ndarray, valid: np.ndarray,
+                      joints: list[int]) -> np.ndarray:
+    """(T, 3) per frame the median over ``joints`` (the torso) of the Kinect joint minus the placed inertial
+    one, NaN where the frame is not valid: how far the inertial body stands from where the fits put it.
+    The inertial feet are only as well placed as the inertial pelvis, which a body model carries from foot
+    to foot with each step's error; the fits are unbiased, so over a contact run their median places its
+    target (fusion.solve.contact_targets)."""
+    out = np.full((inertial_joints.shape[0], 3), np.nan)
+    rows = np.flatnonzero(valid)
+    if rows.size:
+        out[rows] = np.median(kinect_joints[rows][:, joints] - inertial_joints[rows][:, joints], axis=1)
     return out
 
 
@@ -344,7 +363,9 @@ def fuse(imu: Motion, fits, options: FuseOptions = FuseOptions(), *, skeleton: S
         contact_source = "detected from the inertial foot heights and speeds (the inertial input carries no contacts)"
         fallbacks.append(f"contact flags {contact_source}")
     feet = contact_points(initial_joints)
-    targets, target_mask, target_stats = contact_targets(feet, flags, grid)
+    placement = (placement_offsets(aligned, kinect_joints, kinect_ok & s_imu.ok, joints_used)
+                 if options.feet_placed_by_fits else None)
+    targets, target_mask, target_stats = contact_targets(feet, flags, grid, placement=placement)
     problem = Problem(time=grid, offsets=offsets, rotations=merged.rotations, rotation_weight=merged.rotation_weight,
                       positions=merged.positions, position_weight=merged.position_weight,
                       foot_targets=targets, foot_weight=target_mask.astype(float),
@@ -401,6 +422,8 @@ def fuse(imu: Motion, fits, options: FuseOptions = FuseOptions(), *, skeleton: S
         "chair": chair_report,
         "contacts": {"source": contact_source, "flags": {name: contact_source for name in FOOT_CONTACTS},
                      "targets": target_stats.to_json(),
+                     "targets_placed_by": "the Kinect torso, run by run" if options.feet_placed_by_fits
+                     else "the inertial feet",
                      "frames_with_contact": int(flags.any(1).sum())},
         "foot_skating_cm": {
             "inertial_aligned": metrics.foot_skating_cm(initial_joints, flags),

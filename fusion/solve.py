@@ -990,6 +990,7 @@ class ContactTargetStats:
     runs_rejected_speed: int = 0  # the foot travelled faster than a planted one can: a wrong flag
     dropouts_bridged: int = 0  # short flag dropouts of a still foot, joined into the plant around them
     edge_frames_added: int = 0  # frames of a still foot just before a flag came on or after it went off
+    runs_without_placement: int = 0  # runs that kept the feet's own mean: no placement on any of their frames
 
     def to_json(self) -> dict:
         return dict(self.__dict__)
@@ -1057,7 +1058,8 @@ def contact_targets(feet: np.ndarray, contacts: np.ndarray, time: np.ndarray, *,
                     max_speed_m_s: float = MAX_CONTACT_SPEED_M_S,
                     max_run_fraction: float | None = None,
                     max_dropout_s: float = MAX_FLAG_DROPOUT_S,
-                    max_edge_s: float = MAX_FLAG_DROPOUT_S) -> tuple[np.ndarray, np.ndarray, ContactTargetStats]:
+                    max_edge_s: float = MAX_FLAG_DROPOUT_S,
+                    placement: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, ContactTargetStats]:
     """Eq. 2's targets: each contact run's mean foot-joint position. feet (T, 4, 3) m, contacts (T, 4) bool.
 
     Returns targets (T, 4, 3) (NaN off contact), mask (T, 4), stats. Flag dropouts of a still foot of at
@@ -1069,7 +1071,12 @@ def contact_targets(feet: np.ndarray, contacts: np.ndarray, time: np.ndarray, *,
     tenth of a second, no more than a planted heel rolls over a whole stance, and pinning it to its mean
     drags the whole body after it (centimetres on every joint while the flag lasts). A run over the whole
     take is a person standing still and is used; max_run_fraction, when given, refuses runs longer than
-    that fraction of the sequence (counted as runs_rejected_length)."""
+    that fraction of the sequence (counted as runs_rejected_length).
+
+    placement (T, 3), NaN where unknown: where the body's placement is known better than the feet's own
+    (fusion.fuse: the Kinect torso against the inertial one), each target is moved by the median of it over
+    the run (robust to a few bad frames); a run without any placement keeps the feet's own mean, counted in
+    runs_without_placement."""
     from fusion.metrics import contact_runs
 
     feet = np.asarray(feet, np.float64)
@@ -1078,7 +1085,9 @@ def contact_targets(feet: np.ndarray, contacts: np.ndarray, time: np.ndarray, *,
     targets = np.full(feet.shape, np.nan)
     mask = np.zeros(contacts.shape, bool)
     time = np.asarray(time, np.float64)
-    runs = used = spread = length = fast = bridged = edge_frames = 0
+    runs = used = spread = length = fast = bridged = edge_frames = unplaced = 0
+    if placement is not None:
+        placement = np.asarray(placement, np.float64)
     for k in range(contacts.shape[1]):
         flags = contacts[:, k]
         if max_dropout_s > 0:
@@ -1101,9 +1110,16 @@ def contact_targets(feet: np.ndarray, contacts: np.ndarray, time: np.ndarray, *,
                 fast += 1
                 continue
             used += 1
+            if placement is not None:
+                known = placement[a:b][np.isfinite(placement[a:b]).all(-1)]
+                if known.shape[0]:
+                    mean = mean + np.median(known, axis=0)
+                else:
+                    unplaced += 1
             targets[a:b, k] = mean
             mask[a:b, k] = True
-    return targets, mask, ContactTargetStats(runs, used, spread, length, int(mask.sum()), fast, bridged, edge_frames)
+    return targets, mask, ContactTargetStats(runs, used, spread, length, int(mask.sum()), fast, bridged, edge_frames,
+                                             unplaced)
 
 
 def speed_window_frames(dt: float) -> int:

@@ -711,7 +711,8 @@ def job_options(args) -> dict:
 
         return {"online": args.online, "offset_s": args.offset, "skeleton": args.skeleton, "fps": args.fps,
                 "lag_s": args.lag, "plots": not args.no_plots, "yaw_only": not args.full_rotation,
-                "weights": key_floats(args.weight, "--weight"), "min_confidence": args.min_confidence}
+                "weights": key_floats(args.weight, "--weight"), "min_confidence": args.min_confidence,
+                "feet_placed_by_fits": args.feet_placed_by_fits}
     if args.batch_job == "dataset-build":
         return {"phases": args.phases, "split_seed": args.split_seed}
     from synth.evaluation import DEFAULT_SECONDS

@@ -45,7 +45,8 @@ def run_fuse(imu_path: Path, fits_path: Path, out: Path, report_path: Path, *, c
              chair_poses: Path | None = None, online: bool = False, offset_s: float | None = None,
              skeleton: str | None = None, fps: float | None = None, lag_s: float = 0.1, plots: bool = True,
              progress: bool = True, yaw_only: bool = True, weights: dict | None = None,
-             min_confidence: float | None = None, solver_workers: int | None = None) -> dict:
+             min_confidence: float | None = None, solver_workers: int | None = None,
+             feet_placed_by_fits: bool = False) -> dict:
     """The `fuse` job on files. solver_workers: processes the offline smoother may use (default one per
     core; `batch fuse` passes 1, its own workers already fill the cores)."""
     if out.suffix.lower() != ".npz":
@@ -65,7 +66,7 @@ def run_fuse(imu_path: Path, fits_path: Path, out: Path, report_path: Path, *, c
         points = load_chair_mesh(chair)
     options = fuse_options(online=online, offset_s=offset_s, fps=fps, lag_s=lag_s, yaw_only=yaw_only,
                            min_sync_confidence=min_confidence, weights=weights or {},
-                           solver=SolverSettings(workers=solver_workers))
+                           solver=SolverSettings(workers=solver_workers), feet_placed_by_fits=feet_placed_by_fits)
     bar = None
     callback = None
     if progress:
@@ -128,6 +129,6 @@ def run(args) -> int:
     summary = run_fuse(args.imu, args.fits, args.out, args.report, chair=args.chair, chair_poses=args.chair_poses,
                        online=args.online, offset_s=args.offset, skeleton=args.skeleton, fps=args.fps,
                        lag_s=args.lag, plots=not args.no_plots, yaw_only=not args.full_rotation, weights=weights,
-                       min_confidence=args.min_confidence)
+                       min_confidence=args.min_confidence, feet_placed_by_fits=args.feet_placed_by_fits)
     print(json.dumps(summary, indent=2))
     return 0

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
-from body.contacts import motion_contacts, planted_heights
+from body.contacts import contact_points, motion_contacts, planted_heights
 from body.fits import ChairPoses, KinectFits
 from body.motion import Motion
 from body.sampling import sample_cubic, sample_quaternions, sampling
@@ -678,6 +678,12 @@ class InertialDefects:
     yaw_drift_deg_per_min: the heading of the whole body drifts about the vertical at this rate; the
       pelvis trajectory is dead-reckoned with the drifting heading (its steps turn with it).
     position_drift_cm_per_min: plus a horizontal position drift at this speed, in a random direction.
+    pelvis_from_feet: the pelvis placed as an inertial suit's body model places it: from the planted foot
+      point (the truth's contact flags) up through the noisy legs; a foot point's place is fixed where it
+      comes down and the pelvis is carried by the truth's own motion while no foot is planted, so the
+      legs' orientation noise reaches the pelvis and each step's error stays (a random walk over steps).
+      False: the truth's pelvis, dead-reckoned with the heading drift (no noise of its own). Without
+      known contacts the truth's pelvis is used either way.
     contact_flip_fraction: the share of each foot-contact flag's frames flipped, in short runs of
       contact_flip_run_s (min, max).
     clock_offset_s: imu_time = truth_time + clock_offset_s. rate_hz: the stream's frame rate.
@@ -691,6 +697,7 @@ class InertialDefects:
     position_drift_cm_per_min: float = 5.0
     contact_flip_fraction: float = 0.02
     contact_flip_run_s: tuple[float, float] = (0.03, 0.15)
+    pelvis_from_feet: bool = False
     clock_offset_s: float = 0.0
     rate_hz: float = 60.0
     world_yaw_deg: float = 63.0
@@ -808,12 +815,57 @@ def _flip_runs(flags: np.ndarray, fraction: float, run_frames: tuple[int, int], 
     return out
 
 
+def pelvis_from_planted_feet(pelvis: np.ndarray, feet_from_pelvis: np.ndarray, contacts: np.ndarray,
+                             speeds: np.ndarray, *, switch_m_s: float = 0.02) -> np.ndarray:
+    """(T, 3) the pelvis as a body model finds it from its feet. While a foot point is planted (contacts
+    (T, 4)) the pelvis hangs from where that point came down, through feet_from_pelvis (T, 4, 3) (the point
+    minus the pelvis in the measured, noisy body); while none is, it moves as ``pelvis`` (T, 3), the true
+    pelvis, does (what integrating the pelvis sensor's acceleration gives over a step). Of the planted
+    points the stillest carries the body (speeds (T, 4), the true points' m/s: a heel rolls forward while
+    its toe holds); another takes over when it is switch_m_s slower, or the carrying point lifts, its
+    place taken from the body where it stands then (so each handover keeps the error so far)."""
+    n = pelvis.shape[0]
+    out = np.empty_like(pelvis)
+    out[0] = pelvis[0]
+    flags = np.asarray(contacts, bool)
+    speed = np.where(flags, speeds, np.inf)
+    stillest = np.argmin(speed, axis=1).tolist()
+    stillest_speed = speed[np.arange(n), stillest].tolist()
+    speed_list = speed.tolist()
+    anchor = -1
+    planted = None
+    for t in range(n):
+        if anchor >= 0 and np.isfinite(speed_list[t][anchor]):
+            out[t] = planted - feet_from_pelvis[t, anchor]
+        elif t > 0:
+            out[t] = out[t - 1] + (pelvis[t] - pelvis[t - 1])
+        else:
+            out[t] = pelvis[t]
+        best = stillest[t]
+        if not np.isfinite(stillest_speed[t]):
+            anchor = -1
+        elif anchor < 0 or not np.isfinite(speed_list[t][anchor]) or \
+                speed_list[t][anchor] > stillest_speed[t] + switch_m_s:
+            anchor = best
+            planted = out[t] + feet_from_pelvis[t, anchor]
+    return out
+
+
+def _point_speeds(points: np.ndarray, time: np.ndarray) -> np.ndarray:
+    """(T, K) m/s of points (T, K, 3) by central differences (one-sided at the ends)."""
+    if points.shape[0] < 2:
+        return np.zeros(points.shape[:2])
+    return np.linalg.norm(np.gradient(points, time, axis=0), axis=-1)
+
+
 def _simulate_imu(truth: Motion, sk: Skeleton, d: InertialDefects, seed: int) -> Motion:
     """The inertial stream: truth-clock times resampled at d.rate_hz, defects in the module's order."""
     t_truth = truth.time[0] + np.arange(int(np.floor((truth.time[-1] - truth.time[0]) * d.rate_hz + 1e-9)) + 1) / d.rate_hz
     local, trans = _sample_local(truth, t_truth)
     n = t_truth.size
-    glob = forward_kinematics(sk, local, trans).rotations.copy()
+    true_body = forward_kinematics(sk, local, trans)
+    true_joints = true_body.positions
+    glob = true_body.rotations.copy()
     # sensor-to-segment calibration error, constant per segment (body frame: right-multiplied)
     calib = axis_angle_to_matrix(_random_rotvecs(_rng(seed, 1), (JOINT_COUNT,), d.calibration_error_deg * DEG))
     glob = glob @ calib
@@ -831,11 +883,16 @@ def _simulate_imu(truth: Motion, sk: Skeleton, d: InertialDefects, seed: int) ->
         noise *= d.noise_deg * DEG / np.sqrt(np.mean(np.sum(noise ** 2, axis=-1)))
         glob = glob @ axis_angle_to_matrix(noise)
     local = local_from_global(glob)
+    pelvis = trans + sk.offsets[0]
+    idx = np.clip(np.searchsorted(truth.time, t_truth - 0.5 / d.rate_hz), 0, truth.time.size - 1)
+    if d.pelvis_from_feet and truth.contacts_known:
+        noisy = forward_kinematics(sk, local, trans).positions
+        pelvis = pelvis_from_planted_feet(pelvis, contact_points(noisy) - noisy[:, :1], truth.foot_contacts[idx],
+                                          _point_speeds(contact_points(true_joints), t_truth))
     # heading drift of the whole body, and the pelvis dead-reckoned with it
     elapsed = t_truth - t_truth[0]
     drift = _rot(2, d.yaw_drift_deg_per_min * DEG / 60.0 * elapsed)
     local[:, 0] = drift @ local[:, 0]
-    pelvis = trans + sk.offsets[0]
     steps = np.einsum("tij,tj->ti", drift[1:], np.diff(pelvis, axis=0))
     pelvis = np.concatenate([pelvis[:1], pelvis[0] + np.cumsum(steps, axis=0)])
     heading = _rng(seed, 3).uniform(0, 2 * np.pi)
@@ -848,7 +905,6 @@ def _simulate_imu(truth: Motion, sk: Skeleton, d: InertialDefects, seed: int) ->
     trans_imu = pelvis - sk.offsets[0]
     joints = forward_kinematics(sk, poses, trans_imu).positions
     # contact flags: the truth's at the nearest frame, short runs flipped
-    idx = np.clip(np.searchsorted(truth.time, t_truth - 0.5 / d.rate_hz), 0, truth.time.size - 1)
     contacts = truth.foot_contacts[idx].copy()
     runs = tuple(max(1, int(round(s * d.rate_hz))) for s in d.contact_flip_run_s)
     flip_rng = _rng(seed, 4)

@@ -312,3 +312,19 @@ def test_an_imu_rate_other_than_the_truth_s_is_resampled(truth):
     at = interpolate_motion(cap.truth, cap.imu.time + cap.true_time_offset_s)
     from fusion.metrics import mpjpe_cm
     assert mpjpe_cm(imu_in_scene(cap).joints, at.joints) < 0.05  # interpolation only: well under a mm
+
+
+def test_a_pelvis_carried_from_the_planted_feet_is_the_truths_without_noise_and_wanders_with_it():
+    truth = sitting_motion(20.0, 60.0, seed=3)
+
+    def pelvis_error_cm(defects):
+        capture = simulate_capture(truth, defects, seed=3)
+        imu = imu_in_scene(capture)
+        at = interpolate_motion(capture.truth, np.clip(imu.time, capture.truth.time[0], capture.truth.time[-1]))
+        return 100.0 * np.linalg.norm(imu.joints[:, 0] - at.joints[:, 0], axis=-1)
+
+    # the procedural feet are exactly planted: hung from them through exact legs, the pelvis is the truth's
+    assert pelvis_error_cm(replace(NO_IMU_DEFECTS, pelvis_from_feet=True)).max() < 1e-4
+    # through noisy legs each handover keeps the error so far: well beyond the truth's pelvis with drift alone
+    wandering, kept = pelvis_error_cm(InertialDefects(pelvis_from_feet=True)), pelvis_error_cm(InertialDefects())
+    assert wandering.mean() > 3.0 * kept.mean() and wandering.mean() > 1.0  # 3.6 against 0.53 cm

@@ -347,3 +347,22 @@ def test_a_short_contact_flag_on_a_swinging_foot_is_dropped_and_does_not_pin_the
     toe = contact_points(result.motion.joints)[flagged, 1]
     true_toe = contact_points(truth_at(truth, result.motion.time[flagged]))[:, 1]
     assert np.linalg.norm(toe - true_toe, axis=-1).max() < 0.03
+
+
+def test_foot_targets_placed_by_the_fits_hold_a_body_whose_inertial_pelvis_wanders_from_step_to_step():
+    from sim.capture import InertialDefects, interpolate_motion, simulate_capture, sitting_motion
+
+    capture = simulate_capture(sitting_motion(20.0, 60.0, seed=3), InertialDefects(pelvis_from_feet=True), seed=3)
+
+    def error_cm(placed: bool) -> tuple[float, dict]:
+        result = fuse(capture.imu, capture.fits, FuseOptions(offset_s=capture.true_time_offset_s, feet_placed_by_fits=placed),
+                      skeleton=capture.skeleton, chair_poses=capture.chair_poses, chair_points=capture.chair_mesh_points)
+        m = result.motion
+        inside = (m.time >= capture.truth.time[0]) & (m.time <= capture.truth.time[-1])
+        at = interpolate_motion(capture.truth, m.time[inside])
+        return 100.0 * np.linalg.norm(m.joints[inside] - at.joints, axis=-1).mean(), result.report["contacts"]
+
+    inertial, report_off = error_cm(False)
+    placed, report_on = error_cm(True)
+    assert placed < 0.75 * inertial  # 0.85 against 1.35 cm
+    assert report_on["targets_placed_by"].startswith("the Kinect") and report_off["targets_placed_by"] == "the inertial feet"

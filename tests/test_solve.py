@@ -274,6 +274,21 @@ def test_a_grown_run_stops_where_the_next_run_of_its_foot_begins():
     assert not grown[40:45].any() and added == 10 + 10  # the outer ends only, 10 frames each by the speed
 
 
+def test_a_placement_moves_each_run_target_by_its_median_over_the_run_and_a_run_without_one_is_counted():
+    frames = 120
+    t = np.arange(frames) / FPS
+    feet = np.zeros((frames, 4, 3))
+    contacts = np.zeros((frames, 4), bool)
+    contacts[10:50, 0] = True
+    contacts[70:110, 0] = True
+    placement = np.full((frames, 3), np.nan)
+    placement[10:50] = [0.02, -0.01, 0.0]
+    placement[20] = [0.5, 0.5, 0.0]  # one bad fit: the median does not see it
+    targets, mask, stats = S.contact_targets(feet, contacts, t, placement=placement, max_edge_s=0.0)
+    assert np.allclose(targets[10:50, 0], [0.02, -0.01, 0.0])
+    assert np.allclose(targets[70:110, 0], 0.0) and stats.runs_without_placement == 1
+
+
 def test_the_online_smoother_bridges_a_dropout_causally_as_the_offline_targets_do():
     frames = 200
     pose = smooth_pose(frames, seed=4, amplitude=0.05)
