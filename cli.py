@@ -72,6 +72,7 @@ EXAMPLES = {
              "  python cli.py synth --chair scan.obj --chair-pose pose.json --start take.npz "
              "--contacts right_hand=sample --out out/more.npz --seed 3",
     "eval": "python cli.py eval --data out/couch-layout --out out/eval/table3.json\n"
+            "  python cli.py eval --chairs stool.ply armchair.obj --out out/eval/chairs.json --seconds 15\n"
             "  python cli.py eval --data out/couch-layout --ckpt out/couch.safetensors --out out/eval/table3.json "
             "--png out/eval/rollouts.png --sequences 10 --seconds 20 --seed 1",
     "extend": "python cli.py extend take.npz --chair chair.ply --contacts \"right_hand=0.1,-0.25,0.45\" --seconds 6 "
@@ -367,8 +368,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = job("eval", "The COUCH evaluation (the supplementary's table 3) on a dataset folder's test split: COUCH "
                     "against PoseNet and PoseNet+, foot skating, penetration and distance to contact, beside the "
                     "paper's numbers; JSON results and a PNG of example rollouts.")
-    p.add_argument("--data", required=True, type=Path, metavar="DIR",
-                   help="a dataset folder (per sequence motion.npz, chair.ply, meta.json; split.json): its test split")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--data", type=Path, metavar="DIR",
+                        help="a dataset folder (per sequence motion.npz, chair.ply, meta.json; split.json): its test split")
+    source.add_argument("--chairs", type=Path, nargs="+", metavar="MESH",
+                        help="chair meshes (as for synth --chair) instead: per chair a standing start 2 m in front of it, "
+                             "both hands to the seat, no recorded row")
+    p.add_argument("--chair-frame", choices=("estimate", "mesh"), default="estimate",
+                   help="with --chairs: as for synth (default estimate)")
     p.add_argument("--ckpt", type=Path, metavar="CKPT", help="a checkpoint of the networks (default: the shipped model)")
     p.add_argument("--out", required=True, type=Path, metavar="RESULTS.json", help="the results")
     p.add_argument("--png", type=Path, metavar="FILE.png", help="the example rollouts (default: RESULTS.png beside --out)")

@@ -9,7 +9,11 @@ of the whole loop (sensors, the three networks' steps, the run-time step, IK), m
 Target: >= 200 frames/s (over 6x real time at 30 fps). The fill: seconds to bridge a 2 s gap in a
 60 fps procedural take (target < 1 s). Without a shipped model the figures are absent and the
 reason is given.
-Usage: python benchmarks/synth.py [--seconds 10] [--runs 3]
+Also the evaluation of table 3 (synth.evaluation, as `eval --chairs`) on chairs that are not
+procedural, with the shipped model, one attempt each from the standing start toward both hands on the
+seat, ``--seconds`` long: the CMU clips' stool (jobs.dataset.stool_mesh at its 0.80 m), the box chair the
+tests build by hand (tests.test_features.box_chair) and a hand-built bench (a 1.2 m board on two slabs).
+Usage: python benchmarks/synth.py [--seconds 10] [--runs 3] [--no-chairs]
 """
 from __future__ import annotations
 
@@ -86,14 +90,47 @@ def fill_speed(runs: int) -> dict:
             "seconds_runs": [round(t, 3) for t in times], "target_s": 1.0, "meets_target": median < 1.0}
 
 
+def hand_built_chairs() -> dict:
+    """The non-procedural chairs of the module docstring, each a ChairMesh in its own chair frame."""
+    from jobs.dataset import stool_mesh
+    from synth.chair import ChairMesh, box_mesh, merge_meshes
+    from tests.test_features import box_chair
+
+    stool_v, stool_f, _ = stool_mesh(0.80)
+    box = box_chair()
+    bench = merge_meshes([box_mesh([-0.2, -0.6, 0.41], [0.2, 0.6, 0.45]),
+                          box_mesh([-0.18, -0.58, 0.0], [0.18, -0.52, 0.41]),
+                          box_mesh([-0.18, 0.52, 0.0], [0.18, 0.58, 0.41])])
+    return {"cmu stool (0.80 m)": ChairMesh(stool_v, stool_f, name="cmu stool"),
+            "box chair (tests)": ChairMesh(box.vertices, box.triangles, name="box chair"),
+            "bench (1.2 m board)": ChairMesh(*bench, name="bench")}
+
+
+def chairs_evaluation(seconds: float) -> dict:
+    from jobs.model import SHIPPED_MODEL
+    from synth.checkpoint import load_checkpoint
+    from synth.evaluation import METHODS, chair_attempt, evaluate
+
+    if not SHIPPED_MODEL.exists():
+        return {"skipped": f"no shipped model at {SHIPPED_MODEL}"}
+    networks = load_checkpoint(SHIPPED_MODEL).networks
+    attempts = [chair_attempt(name, chair) for name, chair in hand_built_chairs().items()]
+    evaluation = evaluate(networks, attempts, METHODS, seconds=seconds, seed=0, keep_rollouts=0)
+    return {"seconds": seconds, "start": "standing, 2 m in front; goal: both hands on the seat",
+            "summary": {s.method: s.to_dict() for s in evaluation.summaries},
+            "per_chair": [s.to_dict() for s in evaluation.scores]}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0, help="seconds synthesized per run")
     parser.add_argument("--runs", type=int, default=3)
+    parser.add_argument("--no-chairs", action="store_true", help="skip the evaluation on non-procedural chairs")
     args = parser.parse_args()
     torch.set_num_threads(1)
     result = {"benchmark": "synth", "torch_threads": 1, "rollout": rollout_speed(args.seconds, args.runs),
               "fill_2s_gap": fill_speed(args.runs),
+              "non_procedural_chairs": None if args.no_chairs else chairs_evaluation(args.seconds),
               "machine": platform.machine(), "processor": platform.processor() or None,
               "python": platform.python_version(), "torch": torch.__version__}
     print(json.dumps(result))

@@ -106,6 +106,22 @@ def held_out_sequences(data: Path, cap: int | None) -> tuple[list[EvaluationSequ
     return sequences, skipped, len(names)
 
 
+def chair_sequences(paths: list[Path], frame: str = "estimate") -> list[EvaluationSequence]:
+    """One attempt per chair mesh (synth.evaluation.chair_attempt: a standing start, both hands to the
+    seat), each read as `synth --chair` reads it (jobs.synth.load_chair, ``frame`` as its --chair-frame);
+    named by the file's stem, numbered where two stems are alike."""
+    from jobs.synth import load_chair
+    from synth.evaluation import chair_attempt
+
+    stems = [Path(p).stem for p in paths]
+    sequences = []
+    for i, path in enumerate(paths):
+        chair, _ = load_chair(Path(path), frame, None)
+        name = stems[i] if stems.count(stems[i]) == 1 else f"{stems[i]}-{i + 1}"
+        sequences.append(chair_attempt(name, chair))
+    return sequences
+
+
 # ---- writing -------------------------------------------------------------------------------------------
 def _cell(value: float, decimals: int = 2) -> str:
     return "n/a" if not np.isfinite(value) else f"{value:.{decimals}f}"
@@ -130,9 +146,12 @@ def table_3(evaluation: Evaluation) -> str:
     return "\n".join(lines)
 
 
-def results(evaluation: Evaluation, *, data: Path, ckpt: Path, skipped: list[dict], test_count: int) -> dict:
-    """RESULTS.json's content (module docstring)."""
-    return {"data": str(data), "split": "test", "test_sequences": test_count,
+def results(evaluation: Evaluation, *, data: Path | list[Path], ckpt: Path, skipped: list[dict],
+            test_count: int) -> dict:
+    """RESULTS.json's content (module docstring); ``data`` a dataset folder, or the --chairs meshes."""
+    chairs = isinstance(data, list)
+    return {"data": [str(p) for p in data] if chairs else str(data),
+            "split": "standing starts on the given chairs" if chairs else "test", "test_sequences": test_count,
             "evaluated": sorted({s.sequence for s in evaluation.scores}), "skipped": skipped,
             "checkpoint": str(ckpt), "seconds": evaluation.seconds, "seed": evaluation.seed,
             "methods": {m.name: m.control for m in METHODS}, "definitions": DEFINITIONS,
@@ -209,7 +228,13 @@ def run(args) -> int:
     png = Path(args.png) if args.png is not None else out.with_suffix(".png")
     if png.suffix.lower() != ".png":
         raise UsageError(f"--png must be a .png file, not {png.name}")
-    sequences, skipped, test_count = held_out_sequences(Path(args.data), args.sequences)
+    chairs = getattr(args, "chairs", None)
+    if chairs:
+        sequences = chair_sequences(list(chairs), getattr(args, "chair_frame", "estimate"))[:args.sequences]
+        skipped, test_count, data = [], len(chairs), list(chairs)
+    else:
+        sequences, skipped, test_count = held_out_sequences(Path(args.data), args.sequences)
+        data = Path(args.data)
     from jobs.synth import load_networks
 
     networks, ckpt = load_networks(args.ckpt)
@@ -223,15 +248,19 @@ def run(args) -> int:
     evaluation = evaluate(networks, sequences, METHODS, seconds=seconds, seed=args.seed,
                           keep_rollouts=EXAMPLE_ROWS, progress=lambda line: print(line, file=sys.stderr))
     with atomic_output(out) as handle:
-        json.dump(results(evaluation, data=Path(args.data), ckpt=ckpt, skipped=skipped, test_count=test_count),
+        json.dump(results(evaluation, data=data, ckpt=ckpt, skipped=skipped, test_count=test_count),
                   handle, indent=2)
         handle.write("\n")
     plot_rollouts(evaluation.rollouts, png)
-    print(f"Table 3 on {len(sequences)} of the {test_count} test sequences of {args.data} ({seconds:g} s each, "
-          f"checkpoint {ckpt}; {RECORDED}: the held-out recordings themselves)\n")
+    if chairs:
+        print(f"Table 3 on {len(sequences)} chairs ({', '.join(s.name for s in sequences)}; a standing start, both "
+              f"hands to the seat, {seconds:g} s each, checkpoint {ckpt}; no recorded row)\n")
+    else:
+        print(f"Table 3 on {len(sequences)} of the {test_count} test sequences of {args.data} ({seconds:g} s each, "
+              f"checkpoint {ckpt}; {RECORDED}: the held-out recordings themselves)\n")
     print(table_3(evaluation))
     print(f"\nwritten: {out}, {png}")
     return 0
 
 
-__all__ = ["held_out_sequences", "plot_rollouts", "results", "run", "table_3"]
+__all__ = ["chair_sequences", "held_out_sequences", "plot_rollouts", "results", "run", "table_3"]

@@ -105,6 +105,7 @@ LABEL_ON = 0.5  # a predicted contact label above this is a contact
 FOOT_ON_FLOOR_M = 0.05  # a foot point this close above its planted height is on the floor
 START_FRAMES = PAST_FRAMES + 1  # the recorded start: one second and the current frame
 DEFAULT_SECONDS = 20.0  # an attempt: the procedural recordings touch 13-17 s after their start (make's sequences)
+SEAT_CONTACT_SIDE_M = 0.18  # seat_goal: each hand this far to the side of the seat's centre
 WRIST_LABELS = tuple(LABELS.index(h) for h in HANDS)  # right_wrist, left_wrist columns
 PELVIS_LABEL = LABELS.index("pelvis")
 HAND_CAPSULES = tuple(i for i, c in enumerate(CAPSULES) if c[1] in ("right_hand", "left_hand"))  # wrist -> hand
@@ -326,6 +327,38 @@ def evaluation_sequence(sequence: DatasetSequence) -> EvaluationSequence:
     after = slice(START_FRAMES, None)  # the recording from the first frame a rollout synthesizes
     return EvaluationSequence(sequence.name, chair, start, goal, sequence.interaction,
                               sequence.motion.frames(after), sequence.hand_contacts[after])
+
+
+def seat_goal(chair: ChairMesh, *, side_m: float = SEAT_CONTACT_SIDE_M) -> ContactGoal:
+    """Both hands on the seat, ``side_m`` to either side of the chair frame's origin (right hand at -y),
+    each on the surface point closest to the seat's top there: the top is where a ray dropped onto the
+    origin from above the mesh first meets it (the seat's centre in the chair frame). The goal of an
+    attempt on a chair that comes without a recording, as one steadies oneself while sitting down.
+    InputError where nothing lies under the origin (the mesh is not in its chair frame)."""
+    import open3d as o3d
+
+    top = float(chair.bounds[1][2]) + 0.1
+    ray = o3d.core.Tensor(np.array([[0.0, 0.0, top, 0.0, 0.0, -1.0]], dtype=np.float32))
+    hit = float(chair._raycasting().cast_rays(ray)["t_hit"].numpy()[0])
+    if not np.isfinite(hit):
+        raise InputError(f"{chair.name or 'the chair'}: nothing lies under its chair frame's origin, so it has no seat "
+                         "to put the hands on (is the mesh in its chair frame?)")
+    z = top - hit
+    right, left = chair.closest_points(np.array([[0.0, -side_m, z], [0.0, side_m, z]]))
+    return ContactGoal(tuple(float(v) for v in right), tuple(float(v) for v in left))
+
+
+def chair_attempt(name: str, chair: ChairMesh, *, goal: ContactGoal | None = None,
+                  skeleton: Skeleton | None = None) -> EvaluationSequence:
+    """An attempt on a chair with no recording (no reference row): the standing start
+    (synth.synthesis.standing_take, 2 m in front of the chair, facing it) toward ``goal`` (default
+    seat_goal). skeleton: the character (default synth.synthesis.STANDING_HEIGHT_M tall)."""
+    from body.skeleton import skeleton_from_height
+    from synth.synthesis import STANDING_HEIGHT_M, standing_take
+
+    body = skeleton if skeleton is not None else skeleton_from_height(STANDING_HEIGHT_M)
+    return EvaluationSequence(name, chair, standing_take(chair, body), goal if goal is not None else seat_goal(chair),
+                              "standing start, hands on the seat")
 
 
 # ---- scoring -------------------------------------------------------------------------------------------

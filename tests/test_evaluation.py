@@ -341,3 +341,49 @@ def test_eval_without_a_checkpoint_or_a_shipped_model_asks_for_ckpt(dataset, tmp
     monkeypatch.setattr(jobs.model, "SHIPPED_MODEL", tmp_path / "absent.safetensors")
     assert cli.main(["eval", "--data", str(data), "--out", str(tmp_path / "r.json")]) == 2
     assert "--ckpt" in capsys.readouterr().err
+
+
+# ---- chairs without a recording (eval --chairs) ------------------------------------------------------------------
+def test_the_seat_goal_puts_a_hand_on_the_seat_top_to_either_side_of_its_centre():
+    from core.errors import InputError
+    from sim.capture import Chair
+    from synth.evaluation import SEAT_CONTACT_SIDE_M, seat_goal
+
+    chair = box_chair()
+    in_frame = ChairMesh(chair.vertices, chair.triangles, name="box chair")  # its own chair frame
+    goal = seat_goal(in_frame)
+    right, left = np.array(goal.right), np.array(goal.left)
+    top = Chair().seat_height_m
+    assert right[2] == pytest.approx(top, abs=1e-3) and left[2] == pytest.approx(top, abs=1e-3)
+    assert right[1] == pytest.approx(-SEAT_CONTACT_SIDE_M, abs=1e-3) and left[1] == pytest.approx(SEAT_CONTACT_SIDE_M, abs=1e-3)
+    assert abs(right[0]) < 1e-3 and abs(left[0]) < 1e-3
+    # a mesh whose seat is not over its frame's origin has no seat for the hands there
+    aside = ChairMesh(chair.vertices + [3.0, 0.0, 0.0], chair.triangles, name="moved chair")
+    with pytest.raises(InputError, match="nothing lies under"):
+        seat_goal(aside)
+
+
+def test_eval_on_chair_meshes_scores_each_method_from_a_standing_start_without_a_recorded_row(dataset, tmp_path, capsys):
+    from ingest.chairs import save_chair_triangles
+
+    _, ckpt, _, _ = dataset
+    chair = box_chair()
+    paths = []
+    for name, shift in (("box", 0.0), ("wide", 0.5)):
+        path = tmp_path / f"{name}.ply"
+        save_chair_triangles(chair.vertices * [1.0, 1.0 + shift, 1.0], chair.triangles, path)
+        paths.append(str(path))
+    out = tmp_path / "chairs.json"
+    code = cli.main(["eval", "--chairs", *paths, "--chair-frame", "mesh", "--ckpt", str(ckpt), "--out", str(out),
+                     "--seconds", "0.5"])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    results = json.loads(out.read_text())
+    assert set(results["summary"]) == {"PoseNet", "PoseNet+", "COUCH"}  # no recording, no reference row
+    assert results["evaluated"] == ["box", "wide"] and results["data"] == paths
+    assert len(results["scores"]) == 6 and all(s["distance_to_contact_cm"] > 0 for s in results["scores"])
+    assert "Table 3 on 2 chairs" in captured.out and out.with_suffix(".png").is_file()
+    # --data and --chairs are one choice: argparse says so and exits 2
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["eval", "--chairs", paths[0], "--data", str(tmp_path), "--out", str(out)])
+    assert exit_info.value.code == 2
