@@ -1040,6 +1040,8 @@ def extend_flag_edges(flags: np.ndarray, points: np.ndarray, time: np.ndarray, *
         i = a - 1
         while i >= 0 and not out[i] and still[i] and time[a] - time[i] <= max_s + 1e-9 \
                 and np.linalg.norm(points[i] - points[a]) <= max_move_m:
+            if i > 0 and out[i - 1]:
+                break  # the previous run (grown already) ends there: the runs stay two
             out[i] = True
             added += 1
             i -= 1
@@ -1436,7 +1438,7 @@ class OnlineSmoothing:
                 self._hold_dropout(n, k, foot)
                 continue
             if self._run_start[k] >= 0 and self._gap_start[k] >= 0:  # a dropout ends
-                if self._still(n, k, foot, self._gap_start[k] - 1):
+                if not self._faster(n, k, foot, self._gap_start[k] - 1, STILL_FOOT_SPEED_M_S):
                     for a in range(3):
                         self._run_sum[k][a] += self._gap_sum[k][a]
                     self.dropouts_bridged += 1
@@ -1453,11 +1455,10 @@ class OnlineSmoothing:
             mean = [v / frames for v in total]
             if math.dist(foot, mean) > s.max_spread_m:
                 self._rejected[k] = True  # the flag stayed on while the foot moved: not a plant
-            back = max(self._run_start[k], n - self._speed_span)
-            if n > back:
+            fast = self._faster(n, k, foot, self._run_start[k], s.max_speed_m_s)
+            if fast is not None:
                 self._timed[k] += 1
-                if math.dist(foot, self._feet[back % span][k]) > s.max_speed_m_s * (n - back) * s.dt:
-                    self._fast[k] += 1
+                self._fast[k] += fast
             lo = self._index(max(self._run_start[k], first))
             if self._rejected[k] or 2 * self._fast[k] > self._timed[k]:
                 self._foot_w[lo:hi, k] = 0.0
@@ -1478,17 +1479,17 @@ class OnlineSmoothing:
         for a in range(3):
             self._gap_sum[k][a] += foot[a]
         resumable = (n + 1 - (self._gap_start[k] - 1)) * s.dt <= s.max_dropout_s + 1e-9
-        if not (resumable and self._still(n, k, foot, self._gap_start[k] - 1)):
+        if not (resumable and not self._faster(n, k, foot, self._gap_start[k] - 1, STILL_FOOT_SPEED_M_S)):
             self._run_start[k] = self._gap_start[k] = -1
 
-    def _still(self, n: int, k: int, foot: list[float], since: int) -> bool:
-        """Whether foot point k at frame n has moved no faster than STILL_FOOT_SPEED_M_S, measured back
-        over the speed window (not before frame ``since``)."""
+    def _faster(self, n: int, k: int, foot: list[float], since: int, speed_m_s: float) -> bool | None:
+        """Whether foot point k at frame n moved faster than speed_m_s, measured back over the speed window
+        (not before frame ``since``); None where there is no earlier frame to measure from."""
         back = max(since, n - self._speed_span)
         if n <= back:
-            return True
+            return None
         before = self._feet[back % len(self._feet)][k]
-        return math.dist(foot, before) <= STILL_FOOT_SPEED_M_S * (n - back) * self._smoother.dt
+        return math.dist(foot, before) > speed_m_s * (n - back) * self._smoother.dt
 
     def _frame(self, frame: int) -> SmoothedFrame:
         """A frame of the window as it stands, copied out of the buffers."""

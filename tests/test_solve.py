@@ -559,3 +559,15 @@ def test_bad_frames_and_misuse_of_the_stream_are_refused_with_a_clear_sentence()
     online.finish()
     with pytest.raises(UsageError, match="has finished"):
         online.push(frame)
+
+
+def test_two_runs_of_a_still_foot_further_apart_than_a_dropout_are_grown_but_stay_two():
+    frames = 100
+    t = np.arange(frames) / FPS
+    flags = np.zeros(frames, bool)
+    flags[10:40] = True
+    flags[58:90] = True  # 0.3 s off: too long for a dropout, short enough that both ends' growth would meet
+    grown, _ = S.extend_flag_edges(flags, np.zeros((frames, 3)), t)
+    from fusion.metrics import contact_runs
+
+    assert len(contact_runs(grown)) == 2 and grown[40:57].any() and not grown[40:58].all()
