@@ -228,9 +228,9 @@ def run(args) -> int:
     png = Path(args.png) if args.png is not None else out.with_suffix(".png")
     if png.suffix.lower() != ".png":
         raise UsageError(f"--png must be a .png file, not {png.name}")
-    chairs = getattr(args, "chairs", None)
+    chairs = args.chairs
     if chairs:
-        sequences = chair_sequences(list(chairs), getattr(args, "chair_frame", "estimate"))[:args.sequences]
+        sequences = chair_sequences(list(chairs)[:args.sequences], args.chair_frame)
         skipped, test_count, data = [], len(chairs), list(chairs)
     else:
         sequences, skipped, test_count = held_out_sequences(Path(args.data), args.sequences)

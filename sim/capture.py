@@ -826,7 +826,6 @@ def pelvis_from_planted_feet(pelvis: np.ndarray, feet_from_pelvis: np.ndarray, c
     place taken from the body where it stands then (so each handover keeps the error so far)."""
     n = pelvis.shape[0]
     out = np.empty_like(pelvis)
-    out[0] = pelvis[0]
     flags = np.asarray(contacts, bool)
     speed = np.where(flags, speeds, np.inf)
     stillest = np.argmin(speed, axis=1).tolist()

@@ -117,6 +117,17 @@ class ChairMesh:
         d = self.distance(points)
         return np.where(self.inside(points), -d, d)
 
+    def surface_below(self, points: np.ndarray) -> np.ndarray:
+        """(..., 3) chair-frame points -> (...) the height of the first surface straight below each, NaN
+        where a ray dropped from the point meets nothing."""
+        import open3d as o3d
+
+        p = np.asarray(points, dtype=np.float64)
+        shape = p.shape[:-1]
+        rays = np.concatenate([p.reshape(-1, 3), np.tile([0.0, 0.0, -1.0], (int(np.prod(shape, dtype=int)), 1))], 1)
+        hit = self._raycasting().cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
+        return np.where(np.isfinite(hit), p.reshape(-1, 3)[:, 2] - hit, np.nan).reshape(shape)
+
     def closest_points(self, points: np.ndarray) -> np.ndarray:
         """(..., 3) -> (..., 3) the nearest surface point of each, chair frame."""
         shape, q = self._query(points)

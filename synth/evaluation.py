@@ -335,15 +335,10 @@ def seat_goal(chair: ChairMesh, *, side_m: float = SEAT_CONTACT_SIDE_M) -> Conta
     origin from above the mesh first meets it (the seat's centre in the chair frame). The goal of an
     attempt on a chair that comes without a recording, as one steadies oneself while sitting down.
     InputError where nothing lies under the origin (the mesh is not in its chair frame)."""
-    import open3d as o3d
-
-    top = float(chair.bounds[1][2]) + 0.1
-    ray = o3d.core.Tensor(np.array([[0.0, 0.0, top, 0.0, 0.0, -1.0]], dtype=np.float32))
-    hit = float(chair._raycasting().cast_rays(ray)["t_hit"].numpy()[0])
-    if not np.isfinite(hit):
+    z = float(chair.surface_below(np.array([0.0, 0.0, chair.bounds[1][2] + 0.1])))
+    if not np.isfinite(z):
         raise InputError(f"{chair.name or 'the chair'}: nothing lies under its chair frame's origin, so it has no seat "
                          "to put the hands on (is the mesh in its chair frame?)")
-    z = top - hit
     right, left = chair.closest_points(np.array([[0.0, -side_m, z], [0.0, side_m, z]]))
     return ContactGoal(tuple(float(v) for v in right), tuple(float(v) for v in left))
 
