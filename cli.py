@@ -288,8 +288,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", type=Path, metavar="CKPT",
                    help="continue the run that wrote CKPT (its config, settings and seed; on CPU bit for bit)")
     p.add_argument("--seed", type=int, metavar="S", help="initial weights, shuffling, dropout and sampling (default 0)")
-    p.add_argument("--preset", choices=("paper", "published-code"),
-                   help="the network sizes: the paper's (default) or the published code's (with its ramp phases)")
+    p.add_argument("--preset", choices=("paper", "published-code", "compact"),
+                   help="the network sizes: the paper's (default), the published code's (with its ramp phases) or "
+                        "compact (the paper's with a PoseNet sized for a CPU: 3.1 of 16.4 million parameters)")
+    p.add_argument("--lr", type=float, metavar="RATE",
+                   help="initial Adam learning rate (default the paper's: ContactNet and ControlNet 1e-3, PoseNet 1e-4)")
     p.add_argument("--phases", choices=("starke", "ramp"), help="override the preset's local phases (must match DIR)")
     p.add_argument("--small", action="store_true",
                    help="a tiny network (layers a few units wide) for smoke runs in seconds: not a model to use")

@@ -9,6 +9,9 @@ validation losses, lr, teacher-forcing probability and seconds), at the end the 
 
 ``--small`` trains synth.training.small_config (every layer a few units wide: a smoke run in
 seconds, not a model); ``--preset published-code`` the published code's sizes and its ramp phases;
+``--preset compact`` the paper's structure with a PoseNet sized for a CPU (synth.networks
+PoseNetConfig.compact); ``--lr`` replaces the paper's initial learning rate (the cosine decay still
+ends at the paper's final rate);
 ``--phases`` overrides the preset's (it must match the features'). ``--resume CKPT`` continues the
 run that wrote CKPT with its own config, settings and seed (so those options are refused with it);
 ``--stop-after N`` ends this call after N epochs, leaving a resumable checkpoint.
@@ -29,6 +32,9 @@ from synth.networks import CouchConfig
 from synth.training import TrainingRun, TrainSettings, small_config, train_network
 
 
+PRESETS = {"paper": CouchConfig.paper, "published-code": CouchConfig.published_code, "compact": CouchConfig.compact}
+
+
 def log_path(ckpt: Path) -> Path:
     return ckpt.with_name(ckpt.stem + ".log.json")
 
@@ -39,12 +45,12 @@ def plot_path(ckpt: Path) -> Path:
 
 def _config(args) -> CouchConfig | None:
     if args.resume is not None:
-        given = [f"--{n.replace('_', '-')}" for n in ("epochs", "small", "preset", "phases", "seed")
+        given = [f"--{n.replace('_', '-')}" for n in ("epochs", "small", "preset", "phases", "seed", "lr")
                  if getattr(args, n) not in (None, False)]
         if given:
             raise UsageError(f"--resume continues the run with its own config and settings: drop {', '.join(given)}")
         return None
-    config = CouchConfig.published_code() if args.preset == "published-code" else CouchConfig.paper()
+    config = PRESETS[args.preset or "paper"]()
     if args.small:
         config = small_config(config.phases)
     return replace(config, phases=args.phases) if args.phases else config
@@ -166,6 +172,11 @@ def run(args) -> int:
         settings = TrainSettings.paper(args.network)
         if args.epochs is not None:
             settings = replace(settings, epochs=args.epochs)
+        if args.lr is not None:
+            if not args.lr > 0 or (settings.final_lr is not None and args.lr < settings.final_lr):
+                raise UsageError(f"--lr must be a positive rate at or above the decay's final {settings.final_lr}, "
+                                 f"not {args.lr}")
+            settings = replace(settings, lr=args.lr)
     out = Path(args.out)
     log, plot = log_path(out), plot_path(out)
     progress = _Progress(args.network)

@@ -35,8 +35,9 @@ A step (``next_inputs``):
    translation from the pelvis), whose hand joints give the hand points of frame s.
 3. ``decode_controlnet``: "the output of t times the input's scale is the control part of the input
    of t + 1" (synth.targets): the predicted (hand point - target) at keys 6-12 and local phases
-   become frame s's control state as they are; the input's CONTROL_TRAJECTORY_SCALE is applied when
-   the ControlNet input is laid out.
+   become frame s's control state as they are (a hand without a target: zero trajectories, and on
+   request zero local phases); the input's CONTROL_TRAJECTORY_SCALE is applied when the ControlNet
+   input is laid out.
 4. ``frame_inputs``: J, T, G, E, I, C of frame s at synth.layout's offsets, the gating input and the
    ControlNet input, laid out with synth.features.lay_out (every index written exactly once). E and
    I come from the extractor's sensors at root s with the arguments synth.features passes (the root
@@ -108,6 +109,9 @@ assert tuple(HAND_NAMES) == tuple(h.split("_")[0] for h in HANDS), "right, then 
 
 
 # ---- small conversions ------------------------------------------------------------------------------
+PHASES_WITHOUT_TARGET = ("predicted", "zero")  # decode_controlnet: a target-less hand's local phases
+
+
 def _into_root(points: np.ndarray, position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     """(..., 3) scene points -> the root frame (synth.features.to_root_frame, one frame)."""
     return to_root_frame(np.asarray(points)[None], position[None], rotation[None])[0]
@@ -475,11 +479,16 @@ def pose_from_joints(skeleton: Skeleton, positions: np.ndarray, forward: np.ndar
 
 # ---- ControlNet's output -> the control state of frame s --------------------------------------------------
 def decode_controlnet(layouts: CouchLayouts, state: RolloutState, output, *, hand_points: np.ndarray,
-                      hand_targets: np.ndarray) -> ControlState:
+                      hand_targets: np.ndarray, phases_without_target: str = "predicted") -> ControlState:
     """The denormalised ControlNet output of pair t and frame t's state -> frame s's control state
     (module docstring, step 3). hand_points (2, 3): frame s's hand points in the scene (the hand
     joints of ``pose_from_joints``); hand_targets (2, 3) scene, NaN rows where a hand has none: frame
-    s's targets, which the output is relative to. A hand without a target gets zero trajectories."""
+    s's targets, which the output is relative to. A hand without a target gets zero trajectories;
+    its local phases are the predicted ones, or zero with ``phases_without_target="zero"`` (the
+    synthesis loop's choice: synth.synthesis, "Local phases before a target")."""
+    if phases_without_target not in PHASES_WITHOUT_TARGET:
+        raise UsageError(f"phases_without_target must be one of {', '.join(PHASES_WITHOUT_TARGET)}, "
+                         f"not {phases_without_target!r}")
     out = _layouts(layouts).controlnet_output
     now = _state(state).control
     y = _vector(output, out.total, "the ControlNet output")
@@ -487,6 +496,8 @@ def decode_controlnet(layouts: CouchLayouts, state: RolloutState, output, *, han
     has_target = np.all(np.isfinite(targets), axis=-1)
     trajectories = np.stack([out.view(y, f"hand_trajectories.{name}") for name in HAND_NAMES])  # (2, 7, 3)
     phases = np.stack([out.view(y, f"phase_updates.{name}") for name in HAND_NAMES], axis=1)  # (7, 2, W)
+    if phases_without_target == "zero":
+        phases = np.where(has_target[None, :, None], phases, 0.0)
     return ControlState(
         hand_points=hand_points, hand_targets=targets,
         hand_trajectories=np.where(has_target[:, None, None], trajectories, 0.0), local_phases=phases,
@@ -626,11 +637,11 @@ class RolloutStep:
 
 
 def next_inputs(extractor: FeatureExtractor, skeleton: Skeleton, state: RolloutState, posenet_output,
-                controlnet_output, *, hand_targets=None) -> RolloutStep:
+                controlnet_output, *, hand_targets=None, phases_without_target: str = "predicted") -> RolloutStep:
     """Frame t's state and the denormalised PoseNet and ControlNet outputs of pair t -> frame s's
     state, body and inputs (module docstring, steps 1-4). hand_targets (2, 3) chair frame (as
     ContactNet and synth.labels give them), a row of NaN for a hand without one: frame s's targets;
-    None keeps frame t's."""
+    None keeps frame t's. phases_without_target: as ``decode_controlnet`` takes it."""
     ex = _extractor(extractor)
     state = _state(state)
     decoded = decode_posenet(ex.layouts, state, posenet_output)
@@ -643,7 +654,7 @@ def next_inputs(extractor: FeatureExtractor, skeleton: Skeleton, state: RolloutS
         has_target = np.all(np.isfinite(chair_points), axis=-1)[:, None]
         targets = np.where(has_target, ex.chair.to_scene(np.where(has_target, chair_points, 0.0)), np.nan)
     control = decode_controlnet(ex.layouts, state, controlnet_output, hand_points=body.joints[list(HAND_JOINTS)],
-                                hand_targets=targets)
+                                hand_targets=targets, phases_without_target=phases_without_target)
     new = RolloutState(pose, control)
     return RolloutStep(new, body, decoded, frame_inputs(ex, new))
 

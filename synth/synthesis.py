@@ -68,6 +68,17 @@ is refused. The first synthesized frame is one frame (1/30 s) after the start fr
 start's + 1/30 s (the standing take's last frame counts as -1/30 s, so a standing start's first
 frame is at 0 s).
 
+Local phases before a target (``synthesize(..., phases_without_target=...)``, ours). ControlNet runs
+from the first frame, but a hand's target becomes active only once the character sits; until then
+its predicted hand trajectories are zero (as the features write them), and by default its predicted
+local phases are zero too ("zero"). In the training features a hand carries no local phase on 97.7%
+of the frames before its first target (the CMU clips and 300 procedural takes of the shipped
+model's data: amplitude 0 where no contact changes within the phase window), but ControlNet, rolled
+out on its own output for seconds before any target, predicts phases there that PoseNet has never
+seen beside zero hand points: with the predicted phases ("predicted", the networks' raw loop) the
+shipped model's COUCH rollouts walked away from the chair (distance to contact 58-288 cm on six
+held-out procedural takes) where the same PoseNet without control came within 7-36 cm.
+
 Control modes (``synthesize(..., control=...)``, CONTROL_MODES), the supplementary's table-3 methods.
 The series, the activation of the targets and the report are the same in every mode; what differs
 is the hand control that reaches PoseNet's C block (and, through C, its gating input):
@@ -146,6 +157,7 @@ from synth.layout import (
 from synth.networks import ContactNet, ControlNet, CouchNetworks, PoseNet
 from synth.rollout import (
     PAST_FRAMES,
+    PHASES_WITHOUT_TARGET,
     ControlState,
     RolloutState,
     RolloutStep,
@@ -903,18 +915,23 @@ class _Series:
 
 def synthesize(networks, request: SynthesisRequest, *, settings: FeatureSettings | None = None,
                post_process: Callable[[RawRollout], RawRollout] | None = None,
-               control: str = "controlnet") -> SynthesisResult:
+               control: str = "controlnet", phases_without_target: str = "zero") -> SynthesisResult:
     """The motion ``request`` asks for, rolled out by ``networks`` (CouchNetworks or a checkpoint's
     {name: network}; ContactNet only where a contact is sampled) as the module docstring says.
     settings: the features' (synth.features.FeatureSettings; its phases must be the networks').
     post_process: a step applied to the raw rollout before it becomes the Motion
     (synth.ik.post_process_ik: couch.md's post-processing IK; None applies nothing). control: the hand
     control PoseNet gets, one of CONTROL_MODES (module docstring, "Control modes"): "controlnet"
-    (COUCH), "none" (the PoseNet baseline) or "straight" (PoseNet+)."""
+    (COUCH), "none" (the PoseNet baseline) or "straight" (PoseNet+). phases_without_target: "zero"
+    or "predicted", the local phases of a hand that has no target yet (module docstring, "Local
+    phases before a target"; the baselines have none either way)."""
     if not isinstance(request, SynthesisRequest):
         raise UsageError(f"the request must be a SynthesisRequest, not {type(request).__name__}")
     if not isinstance(control, str) or control not in CONTROL_MODES:
         raise UsageError(f"control must be one of {', '.join(CONTROL_MODES)}, not {control!r}")
+    if phases_without_target not in PHASES_WITHOUT_TARGET:
+        raise UsageError(f"phases_without_target must be one of {', '.join(PHASES_WITHOUT_TARGET)}, "
+                         f"not {phases_without_target!r}")
     contactnet, controlnet, posenet = _network_parts(networks)
     layouts = posenet.layouts
     settings = FeatureSettings(phases=layouts.phases) if settings is None else settings
@@ -978,7 +995,7 @@ def synthesize(networks, request: SynthesisRequest, *, settings: FeatureSettings
                 series.active_frame.setdefault(series.goal, f)
             if control == "controlnet":
                 step = next_inputs(extractor, skeleton, state, blended, control_output,
-                                   hand_targets=series.chair_targets())
+                                   hand_targets=series.chair_targets(), phases_without_target=phases_without_target)
             else:
                 step = baseline_step(extractor, skeleton, state, blended, series.chair_targets(), control)
             state, inputs = step.state, step.inputs

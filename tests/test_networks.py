@@ -126,6 +126,21 @@ def test_parameter_counts_equal_a_hand_count_of_the_paper_sizes(paper):
     assert (contact, control, pose, contact + control + pose) == (1_951_826, 3_764_806, 16_352_634, 22_069_266)
 
 
+def test_compact_preset_keeps_the_paper_structure_with_a_cpu_sized_posenet():
+    c = CouchConfig.compact()
+    paper = CouchConfig.paper()
+    assert (c.phases, c.contactnet, c.controlnet) == (paper.phases, paper.contactnet, paper.controlnet)
+    assert (c.posenet.activation, c.posenet.dropout) == (paper.posenet.activation, paper.posenet.dropout)
+    table = layer_table(PoseNet(c.posenet, c.layouts()))
+    assert sizes_of(table, "encoders.JT") == [(355, 256), (256, 256), (256, 256)]
+    assert sizes_of(table, "encoders.I") == [(2048, 128), (128, 128), (128, 128)]
+    assert sizes_of(table, "encoders.E") == [(2034, 128), (128, 128), (128, 128)]
+    assert sizes_of(table, "experts") == [(640, 256), (256, 256), (256, 536)]
+    assert sizes_of(table, "gating") == [(442, 64), (64, 64), (64, 6)]
+    # the figures synth/networks.py and the README give
+    assert parameter_count(PoseNet(c.posenet, c.layouts())) == 3_082_838
+
+
 def test_published_preset_has_the_published_code_sizes(published):
     c = CouchConfig.published_code()
     assert c.phases == "ramp"
@@ -473,7 +488,7 @@ def test_a_seed_fixes_the_initial_weights_and_leaves_the_global_generator_alone(
                        and "std" not in k)
 
 
-@pytest.mark.parametrize("preset", [CouchConfig.paper, CouchConfig.published_code])
+@pytest.mark.parametrize("preset", [CouchConfig.paper, CouchConfig.published_code, CouchConfig.compact])
 def test_configs_round_trip_through_json(preset):
     config = preset()
     again = CouchConfig.from_dict(json.loads(json.dumps(config.to_dict())))

@@ -201,6 +201,25 @@ def test_a_hand_without_a_target_gets_zero_trajectories_whatever_controlnet_pred
     np.testing.assert_array_equal(c.view(control_block(layouts, state.pose, written), "hand_points.left"), 0.0)
 
 
+def test_a_hand_without_a_target_keeps_its_predicted_phases_unless_they_are_asked_zero(sitting):
+    layouts = sitting.layouts
+    out = layouts.controlnet_output
+    state = start_state(sitting.take, 310)
+    y = sitting.targets.controlnet_output[310].astype(np.float64)
+    y[out.slice("phase_updates")] = 0.5
+    targets = state.control.hand_targets.copy()
+    targets[1] = np.nan  # the left hand has no target (yet)
+    kept = decode_controlnet(layouts, state, y, hand_points=state.control.hand_points, hand_targets=targets)
+    zeroed = decode_controlnet(layouts, state, y, hand_points=state.control.hand_points, hand_targets=targets,
+                               phases_without_target="zero")
+    np.testing.assert_array_equal(kept.local_phases, 0.5)
+    np.testing.assert_array_equal(zeroed.local_phases[:, 1], 0.0)  # (keys, hands, width)
+    np.testing.assert_array_equal(zeroed.local_phases[:, 0], 0.5)  # the right hand has its target
+    with pytest.raises(UsageError, match="phases_without_target"):
+        decode_controlnet(layouts, state, y, hand_points=state.control.hand_points, hand_targets=targets,
+                          phases_without_target="none")
+
+
 def test_the_ramp_phase_layout_round_trips_too(ramp):
     for t in (120, 310, 321):
         step = ramp.step(start_state(ramp.take, t), t)

@@ -204,6 +204,24 @@ def test_resume_refuses_options_that_would_change_the_run(tmp_path, capsys):
     assert code == 2 and "--epochs" in capsys.readouterr().err
 
 
+def test_lr_replaces_the_papers_initial_rate_and_is_kept_for_a_resume(features, tmp_path, capsys):
+    out = tmp_path / "p.safetensors"
+    assert cli.main(["train", "posenet", "--data", str(features), "--out", str(out), "--epochs", "2", "--small",
+                     "--device", "cpu", "--lr", "3e-4", "--stop-after", "1"]) == 0
+    log = json.loads((tmp_path / "p.log.json").read_text())
+    assert log["settings"]["lr"] == 3e-4 and log["epochs"][0]["lr"] == 3e-4
+    assert log["settings"]["final_lr"] == TrainSettings.paper("posenet").final_lr
+    assert cli.main(["train", "posenet", "--data", str(features), "--out", str(out), "--resume", str(out)]) == 0
+    assert load_checkpoint(out).training.settings["lr"] == 3e-4
+    capsys.readouterr()
+    code = cli.main(["train", "posenet", "--data", str(features), "--out", str(out), "--resume", str(out),
+                     "--lr", "1e-3"])
+    assert code == 2 and "--lr" in capsys.readouterr().err
+    code = cli.main(["train", "posenet", "--data", str(features), "--out", str(tmp_path / "q.safetensors"),
+                     "--small", "--lr", "1e-7"])
+    assert code == 2 and "--lr" in capsys.readouterr().err
+
+
 def test_the_teacher_forcing_logged_per_epoch_follows_the_schedule_and_the_feedback_switches(features, tmp_path):
     config = replace(SMALL, controlnet=replace(SMALL.controlnet, sampling_start_epoch=1, sampling_end_epoch=3))
     run = train_network(features, tmp_path / "c.safetensors", "controlnet", config=config, device="cpu",
