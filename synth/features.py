@@ -362,7 +362,8 @@ def lay_out(layout: Layout, values: dict[str, np.ndarray], frames: int) -> np.nd
     ``layout.indices(path)`` (its occurrences in order, each occurrence's values in order: a (T, 22, 3)
     J.position lands joint by joint). Every index must be written exactly once."""
     out = np.empty((frames, layout.total), dtype=np.float32)
-    written = np.zeros(layout.total, dtype=np.int32)
+    paths = tuple(values)
+    written = None if paths in layout.complete_path_sets else np.zeros(layout.total, dtype=np.int32)
     for path, value in values.items():
         idx = layout.indices(path)
         v = np.asarray(value)
@@ -373,10 +374,13 @@ def lay_out(layout: Layout, values: dict[str, np.ndarray], frames: int) -> np.nd
             out[:, idx[0]:idx[-1] + 1] = v.reshape(frames, -1)
         else:
             out[:, idx] = v.reshape(frames, -1)
-        written[idx] += 1
-    if np.any(written != 1):
-        first = int(np.argmax(written != 1))
-        raise UsageError(f"{layout.name}: value {first} is written {int(written[first])} times, not once")
+        if written is not None:
+            written[idx] += 1
+    if written is not None:
+        if np.any(written != 1):
+            first = int(np.argmax(written != 1))
+            raise UsageError(f"{layout.name}: value {first} is written {int(written[first])} times, not once")
+        layout.complete_path_sets.add(paths)
     return out
 
 

@@ -137,6 +137,9 @@ class Layout:
     _walks: dict = field(default_factory=dict, init=False, repr=False, compare=False)
     _indices: dict = field(default_factory=dict, init=False, repr=False, compare=False)
     _parts: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+    # the path sets synth.features.lay_out has seen write every index exactly once: which indices a
+    # set writes depends on its paths alone, so the count is made once per set
+    complete_path_sets: set = field(default_factory=set, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         blocks = tuple(self.blocks)

@@ -329,9 +329,10 @@ class CouchConfig:
 
     @classmethod
     def compact(cls) -> CouchConfig:
-        """The paper's ContactNet and ControlNet with PoseNetConfig.compact() (ours), on the paper's
-        local phases: the sizes the shipped model is trained at on a CPU."""
-        return cls(posenet=PoseNetConfig.compact())
+        """Sizes for a CPU, on the paper's local phases: the paper's ContactNet, the ControlNet with the
+        published code's LSTM of 256 (the paper: 512; a quarter of the weights a frame reads) and
+        PoseNetConfig.compact() (ours)."""
+        return cls(controlnet=ControlNetConfig(lstm_hidden=256), posenet=PoseNetConfig.compact())
 
     def layouts(self) -> CouchLayouts:
         return couch_layouts(self.phases)
@@ -388,7 +389,7 @@ class _MLP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         for layer, activated in zip(self.layers, self.activated):
-            x = layer(self.dropout(x))
+            x = layer(self.dropout(x) if self.training else x)  # eval: Dropout is the identity, skip its call
             if activated:
                 x = self.activate(x)
         return x
@@ -465,7 +466,7 @@ class _ExpertMLP(nn.Module):
 
     def forward(self, x: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
         for i, layer in enumerate(self.layers):
-            x = layer(self.dropout(x), alpha)
+            x = layer(self.dropout(x) if self.training else x, alpha)
             if i < len(self.layers) - 1:
                 x = self.activate(x)
         return x

@@ -196,9 +196,8 @@ def _frozen_arrays(owner, shapes: dict[str, tuple[int, ...]], *, nan_rows: tuple
         if a.ndim != len(shape) or any(s not in (-1, n) for s, n in zip(shape, a.shape)):
             wanted = "(" + ", ".join("n" if s == -1 else str(s) for s in shape) + ")"
             raise UsageError(f"{name}.{field_name} must have shape {wanted}, not {a.shape}")
-        allowed = np.isnan(a) if field_name in nan_rows else np.zeros(a.shape, bool)
-        bad = ~np.isfinite(a) & ~allowed
-        if bad.any():
+        finite = np.isfinite(a)
+        if not finite.all() and (field_name not in nan_rows or not np.isnan(a[~finite]).all()):
             raise InputError(f"{name}.{field_name} holds non-finite values")
         a.setflags(write=False)
         object.__setattr__(owner, field_name, a)

@@ -129,7 +129,8 @@ def test_parameter_counts_equal_a_hand_count_of_the_paper_sizes(paper):
 def test_compact_preset_keeps_the_paper_structure_with_a_cpu_sized_posenet():
     c = CouchConfig.compact()
     paper = CouchConfig.paper()
-    assert (c.phases, c.contactnet, c.controlnet) == (paper.phases, paper.contactnet, paper.controlnet)
+    assert (c.phases, c.contactnet) == (paper.phases, paper.contactnet)
+    assert c.controlnet == replace(paper.controlnet, lstm_hidden=CouchConfig.published_code().controlnet.lstm_hidden)
     assert (c.posenet.activation, c.posenet.dropout) == (paper.posenet.activation, paper.posenet.dropout)
     table = layer_table(PoseNet(c.posenet, c.layouts()))
     assert sizes_of(table, "encoders.JT") == [(355, 256), (256, 256), (256, 256)]

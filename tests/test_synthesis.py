@@ -137,6 +137,34 @@ def test_the_loop_returns_a_30_fps_motion_of_the_requested_frames_marked_synthes
     assert result.report.goals[0].active_frame is None
 
 
+def test_posenet_sees_no_local_phase_of_a_hand_before_its_target_is_active_unless_asked(chair, standing):
+    # a ControlNet that predicts a strong phase everywhere; the standing character never sits, so no
+    # hand gets its target: in training such a hand's phase is zero on 97.7% of the frames
+    nets = hold_networks(hold_output(chair, standing), noise=1e-6)
+    c = nets.controlnet
+    mean = np.zeros(c.out_size)
+    mean[c.layouts.controlnet_output.slice("phase_updates")] = 0.7
+    c.set_normalisation(np.zeros(c.in_size), np.ones(c.in_size), mean, np.full(c.out_size, 1e-6))
+    layout = nets.posenet.layouts.posenet_input
+    phases = np.concatenate([layout.indices(f"C.local_phases.{h}") for h in ("right", "left")])
+    seen = []
+    hook = nets.posenet.register_forward_pre_hook(lambda module, args: seen.append(args[0][0, phases].numpy().copy()))
+    try:
+        request = SynthesisRequest(chair, [(seat_point(), seat_point(y=0.2))], seconds=0.3)
+        synthesize(nets, request)
+        default = np.array(seen)
+        seen.clear()
+        synthesize(nets, request, phases_without_target="predicted")
+        predicted = np.array(seen)
+    finally:
+        hook.remove()
+    # the input normalisation is the identity: these are C's raw values, frame by frame
+    np.testing.assert_array_equal(default, 0.0)
+    assert np.abs(predicted[1:]).max() > 0.5  # from the second frame on, ControlNet's phases reach C
+    with pytest.raises(UsageError, match="phases_without_target"):
+        synthesize(nets, request, phases_without_target="off")
+
+
 def test_the_loop_blends_the_predicted_joints_with_the_previous_ones_advanced_by_the_predicted_velocity(
         chair, standing):
     # a held pose whose joints are predicted to move at v but stay where they are: with the 50/50
