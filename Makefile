@@ -39,6 +39,7 @@ bench: system $(STAMP)
 	$(VPY) benchmarks/sync.py
 	$(VPY) benchmarks/features.py
 	$(VPY) benchmarks/train.py
+	$(VPY) benchmarks/train.py --preset compact
 	$(VPY) benchmarks/synth.py
 	$(VPY) benchmarks/preview.py
 	$(VPY) benchmarks/batch.py

@@ -1,4 +1,5 @@
-"""Training and inference speed of the COUCH networks at the paper's sizes; prints one JSON object.
+"""Training and inference speed of the COUCH networks at the paper's sizes (or ``--preset compact``);
+prints one JSON object.
 
 Training: per network, samples per second of synth.training.train_step (the job's own step: the
 batch normalised by the module's statistics, forward, loss, backward, Adam) on synthetic features
@@ -12,7 +13,7 @@ Inference (issue 12's target): PoseNet frames per second at batch 1 on one CPU t
 (torch.set_num_threads(1), inference mode, eval: the input normalised, the network, the output
 denormalised), target >= 500; beside it batch 8 (eight sequences synthesised at once: frames of
 all of them per second), where the experts' weights read per step serve eight frames. With CUDA present, the same on the GPU. Usage: python
-benchmarks/train.py [--steps 100] [--controlnet-steps 10] [--frames 2000] [--threads N]
+benchmarks/train.py [--steps 100] [--controlnet-steps 10] [--frames 2000] [--threads N] [--preset paper|compact]
 """
 from __future__ import annotations
 
@@ -147,16 +148,18 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=2000, help="PoseNet inference frames timed")
     parser.add_argument("--no-cuda", action="store_true", help="CPU only, even where CUDA is present")
     parser.add_argument("--threads", type=int, help="torch threads for training (default: the machine's cores)")
+    parser.add_argument("--preset", choices=("paper", "compact"), default="paper",
+                        help="the network sizes (compact: synth.networks CouchConfig.compact, the shipped model's)")
     args = parser.parse_args()
 
-    config = CouchConfig.paper()
+    config = CouchConfig.compact() if args.preset == "compact" else CouchConfig.paper()
     steps = {"contactnet": args.steps, "controlnet": args.controlnet_steps, "posenet": args.steps}
     devices = [torch.device("cpu")]
     if torch.cuda.is_available() and not args.no_cuda:
         devices.append(torch.device("cuda"))
     cores = os.cpu_count() or 1
     threads = args.threads or cores
-    result: dict = {"benchmark": "train", "config": "paper", "phases": config.phases}
+    result: dict = {"benchmark": "train", "config": args.preset, "phases": config.phases}
     for device in devices:
         torch.set_num_threads(threads)
         training = {name: training_speed(name, config, device, steps[name], args.warmup) for name in NETWORK_CLASSES}
