@@ -11,9 +11,9 @@ Target: >= 200 frames/s (over 6x real time at 30 fps). The fill: seconds to brid
 reason is given.
 Also the evaluation of table 3 (synth.evaluation, as `eval --chairs`) on chairs that are not
 procedural, with the shipped model, one attempt each from the standing start toward both hands on the
-seat, ``--seconds`` long: the CMU clips' stool (jobs.dataset.stool_mesh at its 0.80 m), the box chair the
+seat, ``--chair-seconds`` long (default eval's 20 s: the shipped model sits 8-11 s after a standing start): the CMU clips' stool (jobs.dataset.stool_mesh at its 0.80 m), the box chair the
 tests build by hand (tests.test_features.box_chair) and a hand-built bench (a 1.2 m board on two slabs).
-Usage: python benchmarks/synth.py [--seconds 10] [--runs 3] [--no-chairs]
+Usage: python benchmarks/synth.py [--seconds 10] [--runs 3] [--no-chairs] [--chair-seconds 20]
 """
 from __future__ import annotations
 
@@ -106,10 +106,12 @@ def hand_built_chairs() -> dict:
             "bench (1.2 m board)": ChairMesh(*bench, name="bench")}
 
 
-def chairs_evaluation(seconds: float) -> dict:
+def chairs_evaluation(seconds: float | None) -> dict:
     from jobs.model import SHIPPED_MODEL
     from synth.checkpoint import load_checkpoint
-    from synth.evaluation import METHODS, chair_attempt, evaluate
+    from synth.evaluation import DEFAULT_SECONDS, METHODS, chair_attempt, evaluate
+
+    seconds = DEFAULT_SECONDS if seconds is None else seconds
 
     if not SHIPPED_MODEL.exists():
         return {"skipped": f"no shipped model at {SHIPPED_MODEL}"}
@@ -126,11 +128,14 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=10.0, help="seconds synthesized per run")
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--no-chairs", action="store_true", help="skip the evaluation on non-procedural chairs")
+    parser.add_argument("--chair-seconds", type=float, default=None,
+                        help="seconds per attempt on the non-procedural chairs (default: eval's, "
+                             "synth.evaluation.DEFAULT_SECONDS)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     result = {"benchmark": "synth", "torch_threads": 1, "rollout": rollout_speed(args.seconds, args.runs),
               "fill_2s_gap": fill_speed(args.runs),
-              "non_procedural_chairs": None if args.no_chairs else chairs_evaluation(args.seconds),
+              "non_procedural_chairs": None if args.no_chairs else chairs_evaluation(args.chair_seconds),
               "machine": platform.machine(), "processor": platform.processor() or None,
               "python": platform.python_version(), "torch": torch.__version__}
     print(json.dumps(result))

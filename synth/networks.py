@@ -284,8 +284,8 @@ class PoseNetConfig:
         """A PoseNet sized for a CPU (ours, not the paper's): the same structure with encoders of
         three layers C {64,64,64}, {J,T} {256,256,256}, G {64,64,64}, I {128,128,128},
         E {128,128,128}, gating {64,64} and 6 experts of {256,256}: 3.1 million parameters against
-        16.4, 5.3x the paper's training pairs per second on one thread and an expert table (2.4 million
-        weights, 9.6 MB) that stays in a CPU's cache at run time."""
+        16.4, 5.3x the paper's training pairs per second on one thread, and an expert table of 2.2
+        million weights (8.8 MB, against 13.2 million and 53 MB) that stays in a CPU's cache at run time."""
         return cls(encoder_jt=(256, 256, 256), encoder_g=(64, 64, 64), encoder_e=(128, 128, 128),
                    encoder_i=(128, 128, 128), encoder_c=(64, 64, 64), gating_hidden=(64, 64),
                    expert_hidden=(256, 256), experts=6)
@@ -389,7 +389,9 @@ class _MLP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         for layer, activated in zip(self.layers, self.activated):
-            x = layer(self.dropout(x) if self.training else x)  # eval: Dropout is the identity, skip its call
+            # nn.Linear's own forward without a module call per layer, and Dropout (the identity in
+            # eval) only when training: a run-time frame makes some 60 such calls
+            x = nn.functional.linear(self.dropout(x) if self.training else x, layer.weight, layer.bias)
             if activated:
                 x = self.activate(x)
         return x

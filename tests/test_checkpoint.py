@@ -336,18 +336,20 @@ def test_pack_refuses_a_file_without_a_run_of_the_network_and_other_layouts(tmp_
 
 
 # ---- the shipped model ---------------------------------------------------------------------------
-def test_the_shipped_model_holds_the_three_paper_networks_in_half_precision_within_48_mb():
+def test_the_shipped_model_holds_the_three_compact_networks_in_half_precision_within_16_mb():
+    # the compact preset (the paper's structure, sized to train and run on a CPU: README, "The shipped
+    # model"), not the smoke-test size
     path = jobs.model.SHIPPED_MODEL
-    assert path.stat().st_size <= 48e6
+    assert path.stat().st_size <= 16e6
     ckpt = load_checkpoint(path)
-    paper = CouchConfig.paper()
+    compact = CouchConfig.compact()
     assert set(ckpt.networks) == {"contactnet", "controlnet", "posenet"} and ckpt.dtype == "float16"
-    assert ckpt.layout_version == paper.layouts().version
+    assert ckpt.layout_version == compact.layouts().version
     for name in ckpt.networks:
-        assert getattr(ckpt.config, name) == getattr(paper, name), name  # the paper's sizes, not a smaller net
+        assert getattr(ckpt.config, name) == getattr(compact, name), name
         run = ckpt.runs[name]
         assert run.training.epoch >= 1 and run.provenance is not None and run.training.settings["network"] == name
-    assert sum(parameter_count(m) for m in ckpt.networks.values()) == 22_069_266
+    assert sum(parameter_count(m) for m in ckpt.networks.values()) == 1_951_826 + 1_121_350 + 3_082_838
 
 
 def test_model_info_without_a_path_describes_the_shipped_model(capsys):
