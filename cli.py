@@ -290,7 +290,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, metavar="S", help="initial weights, shuffling, dropout and sampling (default 0)")
     p.add_argument("--preset", choices=("paper", "published-code", "compact"),
                    help="the network sizes: the paper's (default), the published code's (with its ramp phases) or "
-                        "compact (the paper's with a PoseNet sized for a CPU: 3.1 of 16.4 million parameters)")
+                        "compact (the paper's structure sized for a CPU, the shipped model's: ControlNet's LSTM 256, "
+                        "PoseNet 3.1 of 16.4 million parameters)")
     p.add_argument("--lr", type=float, metavar="RATE",
                    help="initial Adam learning rate (default the paper's: ContactNet and ControlNet 1e-3, PoseNet 1e-4)")
     p.add_argument("--phases", choices=("starke", "ramp"), help="override the preset's local phases (must match DIR)")

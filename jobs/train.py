@@ -9,8 +9,8 @@ validation losses, lr, teacher-forcing probability and seconds), at the end the 
 
 ``--small`` trains synth.training.small_config (every layer a few units wide: a smoke run in
 seconds, not a model); ``--preset published-code`` the published code's sizes and its ramp phases;
-``--preset compact`` the paper's structure with a PoseNet sized for a CPU (synth.networks
-PoseNetConfig.compact); ``--lr`` replaces the paper's initial learning rate (the cosine decay still
+``--preset compact`` the paper's structure sized for a CPU (synth.networks CouchConfig.compact:
+ControlNet's LSTM of 256, a smaller PoseNet); ``--lr`` replaces the paper's initial learning rate (the cosine decay still
 ends at the paper's final rate);
 ``--phases`` overrides the preset's (it must match the features'). ``--resume CKPT`` continues the
 run that wrote CKPT with its own config, settings and seed (so those options are refused with it);
@@ -173,9 +173,10 @@ def run(args) -> int:
         if args.epochs is not None:
             settings = replace(settings, epochs=args.epochs)
         if args.lr is not None:
-            if not args.lr > 0 or (settings.final_lr is not None and args.lr < settings.final_lr):
-                raise UsageError(f"--lr must be a positive rate at or above the decay's final {settings.final_lr}, "
-                                 f"not {args.lr}")
+            floor = settings.final_lr or 0.0
+            if not args.lr > floor:
+                raise UsageError(f"--lr must be a rate above {floor:g} (the cosine decay's final rate, or 0 without "
+                                 f"one), not {args.lr:g}")
             settings = replace(settings, lr=args.lr)
     out = Path(args.out)
     log, plot = log_path(out), plot_path(out)

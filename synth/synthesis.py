@@ -76,8 +76,9 @@ of the frames before its first target (the CMU clips and 300 procedural takes of
 model's data: amplitude 0 where no contact changes within the phase window), but ControlNet, rolled
 out on its own output for seconds before any target, predicts phases there that PoseNet has never
 seen beside zero hand points: with the predicted phases ("predicted", the networks' raw loop) the
-shipped model's COUCH rollouts walked away from the chair (distance to contact 58-288 cm on six
-held-out procedural takes) where the same PoseNet without control came within 7-36 cm.
+earlier shipped model's (paper sizes, 3 PoseNet epochs) COUCH rollouts walked away from the chair
+(distance to contact 58-288 cm on six held-out procedural takes); with zero phases the same networks
+came within 7-36 cm.
 
 Control modes (``synthesize(..., control=...)``, CONTROL_MODES), the supplementary's table-3 methods.
 The series, the activation of the targets and the report are the same in every mode; what differs
