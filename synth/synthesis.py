@@ -78,7 +78,8 @@ out on its own output for seconds before any target, predicts phases there that 
 seen beside zero hand points: with the predicted phases ("predicted", the networks' raw loop) the
 earlier shipped model's (paper sizes, 3 PoseNet epochs) COUCH rollouts walked away from the chair
 (distance to contact 58-288 cm on six held-out procedural takes); with zero phases the same networks
-came within 7-36 cm.
+came within 7-36 cm. The compact model's ControlNet (40 epochs) predicts nearly no phase there, and
+the two give the same to 0.1 cm on 16 held-out takes.
 
 Control modes (``synthesize(..., control=...)``, CONTROL_MODES), the supplementary's table-3 methods.
 The series, the activation of the targets and the report are the same in every mode; what differs
