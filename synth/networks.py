@@ -390,7 +390,7 @@ class _MLP(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         for layer, activated in zip(self.layers, self.activated):
             # nn.Linear's own forward without a module call per layer, and Dropout (the identity in
-            # eval) only when training: a run-time frame makes some 60 such calls
+            # eval) only when training: a run-time frame goes through 23 such layers
             x = nn.functional.linear(self.dropout(x) if self.training else x, layer.weight, layer.bias)
             if activated:
                 x = self.activate(x)

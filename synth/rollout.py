@@ -112,6 +112,13 @@ assert tuple(HAND_NAMES) == tuple(h.split("_")[0] for h in HANDS), "right, then 
 PHASES_WITHOUT_TARGET = ("predicted", "zero")  # decode_controlnet: a target-less hand's local phases
 
 
+def check_phases_without_target(choice: str) -> str:
+    """``choice`` if it is one of PHASES_WITHOUT_TARGET, else UsageError."""
+    if choice not in PHASES_WITHOUT_TARGET:
+        raise UsageError(f"phases_without_target must be one of {', '.join(PHASES_WITHOUT_TARGET)}, not {choice!r}")
+    return choice
+
+
 def _into_root(points: np.ndarray, position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     """(..., 3) scene points -> the root frame (synth.features.to_root_frame, one frame)."""
     return to_root_frame(np.asarray(points)[None], position[None], rotation[None])[0]
@@ -485,9 +492,7 @@ def decode_controlnet(layouts: CouchLayouts, state: RolloutState, output, *, han
     s's targets, which the output is relative to. A hand without a target gets zero trajectories;
     its local phases are the predicted ones, or zero with ``phases_without_target="zero"`` (the
     synthesis loop's choice: synth.synthesis, "Local phases before a target")."""
-    if phases_without_target not in PHASES_WITHOUT_TARGET:
-        raise UsageError(f"phases_without_target must be one of {', '.join(PHASES_WITHOUT_TARGET)}, "
-                         f"not {phases_without_target!r}")
+    check_phases_without_target(phases_without_target)
     out = _layouts(layouts).controlnet_output
     now = _state(state).control
     y = _vector(output, out.total, "the ControlNet output")

@@ -159,10 +159,10 @@ from synth.layout import (
 from synth.networks import ContactNet, ControlNet, CouchNetworks, PoseNet
 from synth.rollout import (
     PAST_FRAMES,
-    PHASES_WITHOUT_TARGET,
     ControlState,
     RolloutState,
     RolloutStep,
+    check_phases_without_target,
     decode_controlnet,
     decode_posenet,
     frame_inputs,
@@ -931,9 +931,7 @@ def synthesize(networks, request: SynthesisRequest, *, settings: FeatureSettings
         raise UsageError(f"the request must be a SynthesisRequest, not {type(request).__name__}")
     if not isinstance(control, str) or control not in CONTROL_MODES:
         raise UsageError(f"control must be one of {', '.join(CONTROL_MODES)}, not {control!r}")
-    if phases_without_target not in PHASES_WITHOUT_TARGET:
-        raise UsageError(f"phases_without_target must be one of {', '.join(PHASES_WITHOUT_TARGET)}, "
-                         f"not {phases_without_target!r}")
+    check_phases_without_target(phases_without_target)  # before any work, whatever the control mode
     contactnet, controlnet, posenet = _network_parts(networks)
     layouts = posenet.layouts
     settings = FeatureSettings(phases=layouts.phases) if settings is None else settings

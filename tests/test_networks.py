@@ -138,8 +138,13 @@ def test_compact_preset_keeps_the_paper_structure_with_a_cpu_sized_posenet():
     assert sizes_of(table, "encoders.E") == [(2034, 128), (128, 128), (128, 128)]
     assert sizes_of(table, "experts") == [(640, 256), (256, 256), (256, 536)]
     assert sizes_of(table, "gating") == [(442, 64), (64, 64), (64, 6)]
-    # the figures synth/networks.py and the README give
-    assert parameter_count(PoseNet(c.posenet, c.layouts())) == 3_082_838
+    # a hand count of those sizes, and the figures synth/networks.py and the README give
+    encoders = (chain([355, 256, 256, 256]) + chain([117, 64, 64, 64]) + chain([2034, 128, 128, 128])
+                + chain([2048, 128, 128, 128]) + chain([130, 64, 64, 64]))
+    pose = encoders + chain([442, 64, 64, 6]) + 6 * chain([640, 256, 256, 536])
+    control = chain([66, 128, 128]) + chain([70, 128, 128]) + lstm(256, 256) + lstm(256, 256) + linear(256, 70)
+    assert parameter_count(PoseNet(c.posenet, c.layouts())) == pose == 3_082_838
+    assert parameter_count(ControlNet(c.controlnet, c.layouts())) == control == 1_121_350
 
 
 def test_published_preset_has_the_published_code_sizes(published):
