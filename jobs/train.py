@@ -14,6 +14,8 @@ ControlNet's LSTM of 256, a smaller PoseNet); ``--lr`` replaces the paper's init
 ends at the paper's final rate);
 ``--phases`` overrides the preset's (it must match the features'). ``--resume CKPT`` continues the
 run that wrote CKPT with its own config, settings and seed (so those options are refused with it);
+``--init CKPT`` starts a new run (its own epochs, rate and seed) from the weights of CKPT's network,
+at CKPT's sizes (synth.training.train_network's ``init``: a fine-tune);
 ``--stop-after N`` ends this call after N epochs, leaving a resumable checkpoint.
 """
 from __future__ import annotations
@@ -45,11 +47,13 @@ def plot_path(ckpt: Path) -> Path:
 
 def _config(args) -> CouchConfig | None:
     if args.resume is not None:
-        given = [f"--{n.replace('_', '-')}" for n in ("epochs", "small", "preset", "phases", "seed", "lr")
+        given = [f"--{n.replace('_', '-')}" for n in ("epochs", "small", "preset", "phases", "seed", "lr", "init")
                  if getattr(args, n) not in (None, False)]
         if given:
             raise UsageError(f"--resume continues the run with its own config and settings: drop {', '.join(given)}")
         return None
+    if args.init is not None and not (args.preset or args.small or args.phases):
+        return None  # the checkpoint's sizes
     config = PRESETS[args.preset or "paper"]()
     if args.small:
         config = small_config(config.phases)
@@ -182,7 +186,8 @@ def run(args) -> int:
     log, plot = log_path(out), plot_path(out)
     progress = _Progress(args.network)
     info = {"network": args.network, "checkpoint": str(out), "data": str(args.data), "resumed_from":
-            str(args.resume) if args.resume is not None else None}
+            str(args.resume) if args.resume is not None else None,
+            "initialised_from": str(args.init) if args.init is not None else None}
 
     def on_epoch(epoch: int, history, run_settings: TrainSettings) -> None:
         progress.epoch(epoch, history[-1], progress.last)
@@ -190,6 +195,7 @@ def run(args) -> int:
 
     try:
         result = train_network(args.data, out, args.network, config=config, settings=settings, resume=args.resume,
+                               init=args.init,
                                seed=args.seed if args.seed is not None else 0, device=args.device,
                                stop_after=args.stop_after, on_step=progress.step, on_epoch=on_epoch,
                                on_start=progress.start)

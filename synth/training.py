@@ -35,6 +35,7 @@ so a resumed run continues bit for bit.
 from __future__ import annotations
 
 import contextlib
+import copy
 import json
 import logging
 import math
@@ -579,7 +580,8 @@ def _resolve_device(device: str | None) -> torch.device:
 
 
 def train_network(data: str | Path, out: str | Path, network: str, *, config: CouchConfig | None = None,
-                  settings: TrainSettings | None = None, resume: str | Path | None = None, seed: int = 0,
+                  settings: TrainSettings | None = None, resume: str | Path | None = None,
+                  init: str | Path | None = None, seed: int = 0,
                   device: str | None = None, stop_after: int | None = None,
                   on_step: Callable[[dict[str, float]], None] | None = None,
                   on_epoch: Callable[[int, tuple[dict[str, float], ...], TrainSettings], None] | None = None,
@@ -589,15 +591,24 @@ def train_network(data: str | Path, out: str | Path, network: str, *, config: Co
     A fresh run uses ``config`` (default the paper's), ``settings`` (default TrainSettings.paper)
     and ``seed``. With ``resume`` the checkpoint's config, settings, seed, optimiser, scheduler and
     RNG states continue the run (``settings``, when given, must equal the stored ones; the data
-    must be the same: its stats.npz's sha256). ``stop_after`` ends this call after that many epochs
-    (resumable). ``on_start(first epoch, epochs, batches per epoch)``, ``on_step(losses)`` and
+    must be the same: its stats.npz's sha256). With ``init`` (a fine-tune) the network's weights and
+    normalisation come from that checkpoint and a new run starts from them: new optimiser, schedule
+    (``settings``) and seed; its config for the network must be ``config``'s (None takes the
+    checkpoint's). The inputs stay normalised as the weights learnt them, so features built with other
+    statistics are refused unless the network's normalisation matches. ``stop_after`` ends this call
+    after that many epochs (resumable). ``on_start(first epoch, epochs, batches per epoch)``, ``on_step(losses)`` and
     ``on_epoch(epoch, history so far, settings)`` report progress."""
     if network not in NETWORK_NAMES:
         raise UsageError(f"network must be one of {', '.join(NETWORK_NAMES)}, not {network!r}")
     if stop_after is not None and stop_after < 1:
         raise UsageError(f"stop_after must be >= 1, not {stop_after}")
+    if resume is not None and init is not None:
+        raise UsageError("resume continues a run and init starts a new one from a checkpoint's weights: give one")
     out, torch_device = Path(out), _resolve_device(device)
     ckpt = load_checkpoint(resume, networks=[network]) if resume is not None else None
+    start = _initial_network(init, network, config) if init is not None else None
+    if start is not None:
+        config = start.config if config is None else config
     if ckpt is not None:
         stored = _stored_settings(ckpt, network)
         if settings is not None and settings != stored:
@@ -613,6 +624,8 @@ def train_network(data: str | Path, out: str | Path, network: str, *, config: Co
         raise InputError(f"{resume}: trained on other features ({ckpt.provenance and ckpt.provenance.to_dict()}) "
                          f"than {features.root} ({features.provenance.to_dict()})")
 
+    if start is not None:
+        _check_same_normalisation(init, start.networks[network], features.stats)
     train = load_samples(features, network, "train", config, settings).to(torch_device)
     test = load_samples(features, network, "test", config, settings).to(torch_device)
     if len(train) == 0:
@@ -624,17 +637,43 @@ def train_network(data: str | Path, out: str | Path, network: str, *, config: Co
 
     with deterministic(torch_device.type == "cpu"):
         return _run(features, out, network, config, settings, ckpt, seed, torch_device, train, test, stop_after,
-                    on_step, on_epoch, on_start)
+                    on_step, on_epoch, on_start, start.networks[network] if start is not None else None)
+
+
+def _initial_network(init: str | Path, network: str, config: CouchConfig | None) -> Checkpoint:
+    start = load_checkpoint(init, networks=[network])
+    if network not in start.networks:
+        raise InputError(f"{init}: holds no {network} to start from")
+    if config is not None and (getattr(config, network) != getattr(start.config, network)
+                               or config.phases != start.config.phases):
+        raise UsageError(f"{init}: its {network} is {getattr(start.config, network).to_dict()} with "
+                         f"{start.config.phases} phases, not the requested {getattr(config, network).to_dict()} with "
+                         f"{config.phases} phases: start from a checkpoint of the same sizes")
+    return start
+
+
+def _check_same_normalisation(init: str | Path, model: nn.Module, stats: Mapping[str, np.ndarray]) -> None:
+    probe = copy.deepcopy(model)
+    set_normalisation(probe, stats)
+    mine, theirs = dict(model.named_buffers()), dict(probe.named_buffers())
+    for name, value in mine.items():
+        if not torch.allclose(value, theirs[name], rtol=1e-3, atol=1e-6):  # fp16-stored checkpoints round at 5e-4
+            raise InputError(f"{init}: its network normalises its inputs and outputs with other statistics than "
+                             f"these features' stats.npz ({name} differs): a fine-tune must see its data "
+                             f"as its weights learnt it; build the features with that checkpoint's data")
 
 
 def _run(features, out, network, config, settings, ckpt, seed, device, train, test, stop_after, on_step, on_epoch,
-         on_start) -> TrainingRun:
+         on_start, initial: nn.Module | None = None) -> TrainingRun:
     shuffle = torch.Generator().manual_seed(seed + 1)
     sampling = torch.Generator(device=device).manual_seed(seed + 2)
     if ckpt is None:
         torch.manual_seed(seed)
-        model = NETWORK_CLASSES[network](getattr(config, network), config.layouts())
-        set_normalisation(model, features.stats)
+        if initial is None:
+            model = NETWORK_CLASSES[network](getattr(config, network), config.layouts())
+            set_normalisation(model, features.stats)
+        else:
+            model = initial
         model.to(device).train()
         optimiser, scheduler = _optimiser(model, settings)
         state = TrainingState(0, settings.epochs, seed, (), 0.0, _forcing(network, config, 0), settings.to_dict())

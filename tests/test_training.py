@@ -257,3 +257,44 @@ def test_progress_writes_a_plain_line_every_interval_where_stderr_is_not_a_termi
     assert len(lines) == 1
     assert lines[0] == "posenet: epoch 1/2, batch 60 of 200, 1.00 batches/s, loss 0.125, ETA 2.3 min"
     progress.close()
+
+
+def test_init_fine_tunes_from_a_checkpoints_weights_as_a_new_run(features, tmp_path, capsys):
+    common = ["train", "posenet", "--data", str(features), "--device", "cpu"]
+    first, tuned, fresh = (tmp_path / f"{n}.safetensors" for n in ("first", "tuned", "fresh"))
+    assert cli.main([*common, "--out", str(first), "--epochs", "3", "--small", "--seed", "4", "--lr", "1e-3"]) == 0
+    assert cli.main([*common, "--out", str(tuned), "--init", str(first), "--epochs", "1", "--seed", "5",
+                     "--lr", "2e-4"]) == 0
+    assert cli.main([*common, "--out", str(fresh), "--epochs", "1", "--small", "--seed", "5", "--lr", "2e-4"]) == 0
+    capsys.readouterr()
+    start, a, b = (load_checkpoint(p) for p in (first, tuned, fresh))
+    assert a.config.posenet == SMALL.posenet  # the sizes came from the checkpoint, not the paper's default
+    assert a.training.epoch == 1 and a.training.settings["lr"] == 2e-4 and a.training.seed == 5
+    # it starts where the first run ended, not from new weights: its first epoch is as good as the first run's last
+    assert a.training.loss_history[0]["train_loss"] < b.training.loss_history[0]["train_loss"]
+    assert a.training.loss_history[0]["train_loss"] < 1.5 * start.training.loss_history[-1]["train_loss"]
+    changed = [k for k, v in start.networks["posenet"].state_dict().items()
+               if not torch.equal(v, a.networks["posenet"].state_dict()[k])]
+    assert changed  # and it trained on
+    log = json.loads((tmp_path / "tuned.log.json").read_text())
+    assert log["initialised_from"] == str(first)
+
+
+def test_init_refuses_other_sizes_a_resume_and_features_with_other_statistics(features, tmp_path, capsys):
+    common = ["train", "posenet", "--data", str(features), "--device", "cpu"]
+    first = tmp_path / "first.safetensors"
+    assert cli.main([*common, "--out", str(first), "--epochs", "1", "--small"]) == 0
+    capsys.readouterr()
+    code = cli.main([*common, "--out", str(tmp_path / "o.safetensors"), "--init", str(first), "--preset", "compact"])
+    assert code == 2 and "same sizes" in capsys.readouterr().err
+    code = cli.main([*common, "--out", str(tmp_path / "o.safetensors"), "--init", str(first), "--resume", str(first)])
+    assert code == 2 and "--init" in capsys.readouterr().err
+    other = tmp_path / "other"
+    shutil.copytree(features, other)
+    stats = dict(np.load(other / "stats.npz"))
+    stats["posenet_input_mean"] = stats["posenet_input_mean"] + 0.5
+    np.savez(other / "stats.npz", **stats)
+    code = cli.main(["train", "posenet", "--data", str(other), "--device", "cpu", "--out", str(tmp_path / "o.safetensors"),
+                     "--init", str(first)])
+    err = capsys.readouterr().err
+    assert code == 2 and "other statistics" in err and not (tmp_path / "o.safetensors").exists()
