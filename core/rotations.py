@@ -77,6 +77,14 @@ def matrix_to_quat(m: np.ndarray) -> np.ndarray:
     return q.reshape(m.shape[:-2] + (4,))
 
 
+def matrix_to_axis_angle(m: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) -> axis-angle vectors (..., 3), angle = norm in radians (one scipy conversion, not
+    two through the quaternion)."""
+    m = np.array(m, dtype=np.float64)  # a copy: scipy refuses read-only buffers
+    rv = Rotation.from_matrix(m.reshape(-1, 3, 3)).as_rotvec()
+    return rv.reshape(m.shape[:-2] + (3,))
+
+
 def quat_from_axis_angle(rotvec: np.ndarray) -> np.ndarray:
     """Axis-angle vectors (..., 3), angle = norm in radians -> (..., 4)."""
     rotvec = np.array(rotvec, dtype=np.float64)  # a copy: scipy's from_rotvec refuses read-only buffers

@@ -654,6 +654,50 @@ class ContactNet(_Normalised):
 
 
 # ---- ControlNet ----------------------------------------------------------------------------------
+def _lstm_cell_step(lstm: nn.LSTM, x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor] | None
+                    ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+    """One frame of a unidirectional ``nn.LSTM`` with biases and no projection, in eval mode: x (B x
+    in), state (h, c) each (layers x B x hidden) or None (zeros) -> (top h (B x hidden), (h, c)).
+    The same cell as torch's (gates i, f, g, o from W_ih x + b_ih + W_hh h + b_hh), each layer one
+    matrix product of [x, h] with the two weights packed side by side (made once per weight
+    version, as ExpertLinear packs its experts). At batch 1 on one CPU thread torch's own LSTM call
+    costs 0.62 ms for the compact ControlNet's 2 x 256 layers, this 0.22 ms: the LSTM was the
+    largest single cost of a run-time frame."""
+    hidden, layers = lstm.hidden_size, lstm.num_layers
+    if state is None:
+        zeros = x.new_zeros(layers, x.shape[0], hidden)
+        state = (zeros, zeros)
+    h0, c0 = state
+    packed = _packed_lstm(lstm)
+    top, hs, cs = x, [], []
+    for layer in range(layers):
+        weight, bias = packed[layer]
+        gates = torch.addmm(bias, torch.cat([top, h0[layer]], dim=1), weight)
+        s = torch.sigmoid(gates)
+        c = s[:, hidden:2 * hidden] * c0[layer] + s[:, :hidden] * torch.tanh(gates[:, 2 * hidden:3 * hidden])
+        top = s[:, 3 * hidden:] * torch.tanh(c)
+        hs.append(top)
+        cs.append(c)
+    return top, (torch.stack(hs), torch.stack(cs))
+
+
+def _packed_lstm(lstm: nn.LSTM) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Per layer ((in + hidden) x 4 hidden weight, (4 hidden,) bias), rebuilt when a weight changes."""
+    if lstm.bidirectional or lstm.proj_size or not lstm.bias:
+        raise UsageError("the packed LSTM step needs a unidirectional LSTM with biases and no projection")
+    weights = [getattr(lstm, f"{kind}_l{layer}") for layer in range(lstm.num_layers)
+               for kind in ("weight_ih", "weight_hh", "bias_ih", "bias_hh")]
+    key = tuple((None if w.is_inference() else w._version, w.data_ptr(), w.device, w.dtype) for w in weights)
+    cached = getattr(lstm, "_couch_packed", None)
+    if cached is None or cached[0] != key:
+        with torch.no_grad():
+            packed = [(torch.cat([w_ih, w_hh], dim=1).t().contiguous(), (b_ih + b_hh).contiguous())
+                      for w_ih, w_hh, b_ih, b_hh in (weights[i:i + 4] for i in range(0, len(weights), 4))]
+        cached = (key, packed)
+        lstm._couch_packed = cached
+    return cached[1]
+
+
 @dataclass(frozen=True)
 class ControlNetOutput:
     """prediction (B x T x out or B x out, normalised ControlNet output) and the LSTM state (h, c),
@@ -713,12 +757,18 @@ class ControlNet(_Normalised):
         return ControlNetOutput(self.head(hidden), state)
 
     def step(self, x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor] | None = None) -> ControlNetOutput:
-        """One frame: x (B x in) -> prediction (B x out) and the next state."""
+        """One frame: x (B x in) -> prediction (B x out) and the next state. Without gradients in
+        eval mode (the run time) the LSTM runs as ``_lstm_cell_step``."""
         x = _check_features(x, self.in_size, "ControlNet input")
         if x.ndim != 2:
             raise UsageError(f"ControlNet.step needs one frame (batch, {self.in_size}), not {tuple(x.shape)}")
-        out = self(x[:, None], state)
-        return ControlNetOutput(out.prediction[:, 0], out.state)
+        if self.training or torch.is_grad_enabled():
+            out = self(x[:, None], state)
+            return ControlNetOutput(out.prediction[:, 0], out.state)
+        encoded = torch.cat([self.pose_encoder(x[..., self.pose_slice]),
+                             self.control_encoder(x[..., self.control_slice])], dim=-1)
+        hidden, state = _lstm_cell_step(self.lstm, encoded, state)
+        return ControlNetOutput(self.head(hidden), state)
 
     def feedback(self, prediction: torch.Tensor) -> torch.Tensor:
         """(..., out) normalised prediction of frame t -> (..., 42) normalised hand trajectories of

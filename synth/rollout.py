@@ -66,7 +66,7 @@ import numpy as np
 from body.motion import Motion
 from body.skeleton import JOINT_COUNT, Skeleton, forward_kinematics, local_from_global
 from core.errors import InputError, UsageError
-from core.rotations import matrix_to_quat, quat_to_axis_angle
+from core.rotations import matrix_to_axis_angle
 from synth.features import (
     FACING_MIN_M,
     HAND_JOINTS,
@@ -477,9 +477,9 @@ def pose_from_joints(skeleton: Skeleton, positions: np.ndarray, forward: np.ndar
     for hand in range(JOINTS, JOINT_COUNT):
         world[hand] = world[skeleton.parents[hand]]
     local = local_from_global(world, skeleton.parents)
-    poses = quat_to_axis_angle(matrix_to_quat(local)).reshape(3 * JOINT_COUNT)
+    poses = matrix_to_axis_angle(local).reshape(3 * JOINT_COUNT)
     trans = p[0] - skeleton.offsets[0]
-    joints = forward_kinematics(skeleton, poses, trans).positions
+    joints = forward_kinematics(skeleton, local, trans).positions  # the matrices themselves, not a round trip
     return SmplFrame(poses=poses, trans=trans, joints=np.array(joints))
 
 

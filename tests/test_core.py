@@ -6,6 +6,7 @@ import pytest
 
 from core.conventions import FRAME_TO_WORLD
 from core.rotations import (
+    matrix_to_axis_angle,
     matrix_to_quat,
     quat_angle_between,
     quat_canonical,
@@ -214,6 +215,18 @@ def test_fixed_frame_scanner_resyncs_keeps_a_split_header_and_finds_a_frame_behi
     scanner.feed(good[:3])
     scanner.finish()
     assert errors["truncated"] == 1
+
+
+def test_matrix_to_axis_angle_gives_the_angle_about_the_axis_and_inverts_the_conversion_chain():
+    quarter_about_z = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    np.testing.assert_allclose(matrix_to_axis_angle(quarter_about_z), [0.0, 0.0, np.pi / 2], atol=1e-12)
+    rv = np.random.default_rng(2).normal(size=(4, 6, 3))
+    rv *= np.minimum(1.0, 3.0 / np.linalg.norm(rv, axis=-1, keepdims=True))  # angles below pi: one axis-angle each
+    m = quat_to_matrix(quat_from_axis_angle(rv))
+    m.flags.writeable = False
+    back = matrix_to_axis_angle(m)
+    assert back.shape == (4, 6, 3)
+    np.testing.assert_allclose(back, rv, atol=1e-10)
 
 
 def test_conversions_accept_read_only_arrays_as_samples_hold_them():

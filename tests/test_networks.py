@@ -244,6 +244,24 @@ def test_controlnet_steps_frame_by_frame_equal_the_sequence_forward(paper):
     assert torch.allclose(state[0], whole.state[0], atol=1e-5)
 
 
+def test_controlnet_run_time_steps_without_gradients_equal_torchs_lstm_and_follow_weight_updates(paper):
+    net = paper.controlnet.eval()
+    x = torch.randn(3, 5, 136, generator=torch.Generator().manual_seed(21))
+    with torch.no_grad():
+        whole = net(x)  # torch's own nn.LSTM over the sequence
+        state, steps = None, []
+        for t in range(x.shape[1]):
+            out = net.step(x[:, t], state)  # the packed cell
+            state = out.state
+            steps.append(out.prediction)
+        torch.testing.assert_close(torch.stack(steps, dim=1), whole.prediction, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(state[1], whole.state[1], rtol=1e-5, atol=1e-5)
+        net.lstm.weight_ih_l1.mul_(0.5)  # an in-place update: the packed copy must follow
+        changed = net(x[:, :1]).prediction[:, 0]
+        torch.testing.assert_close(net.step(x[:, 0]).prediction, changed, rtol=1e-5, atol=1e-5)
+        assert not torch.allclose(changed, steps[0], atol=1e-4)
+
+
 def test_expert_blending_equals_a_per_sample_sum_of_expert_weights():
     torch.manual_seed(3)
     config = PoseNetConfig(encoder_jt=(16,), encoder_g=(8,), encoder_e=(8,), encoder_i=(16,), encoder_c=(8,),
