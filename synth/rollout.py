@@ -59,7 +59,8 @@ holds them, so a state near the start reproduces the features there too.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -364,15 +365,40 @@ class DecodedPose:
     """PoseNet's prediction of frame s in the scene.
 
     state: frame s's PoseState (its past: frame t's past with frame t appended). The parts no input
-    of frame s reads, for the run time to blend or check: future_joint_positions (22, 3) scene, the
-    joints 1 s after s placed at the trajectory's last key; inverse_trajectory_position (7, 3) and
+    of frame s reads, for the run time to blend or check, decoded when first asked for (the loop
+    never asks, so a frame does not pay for them): future_joint_positions (22, 3) scene, the joints
+    1 s after s placed at the trajectory's last key; inverse_trajectory_position (7, 3) and
     inverse_trajectory_facing (7, 3) scene, keys 6-12 as predicted relative to the goal of frame s.
     """
 
     state: PoseState
-    future_joint_positions: np.ndarray
-    inverse_trajectory_position: np.ndarray
-    inverse_trajectory_facing: np.ndarray
+    output: np.ndarray = field(repr=False)  # the denormalised PoseNet output, in frame t's root frame
+    layout: Layout = field(repr=False)  # the PoseNet output's
+
+    @cached_property
+    def future_joint_positions(self) -> np.ndarray:
+        # the joints 1 s ahead sit relative to the root of that frame: the trajectory's last key
+        last = root_rotations(self.state.trajectory_facing[-1:])[0]
+        return _points_to_scene(self.layout.view(self.output, "future_joint_positions"),
+                                self.state.trajectory_position[-1], last)
+
+    @cached_property
+    def _goal_frame(self) -> tuple[np.ndarray, np.ndarray]:
+        # the inverse trajectory's frame: frame s's goal (its current key) on the ground, levelled
+        goal_ground = self.state.goal_position[CURRENT_KEY] * np.array([1.0, 1.0, 0.0])
+        return goal_ground, root_rotations(_level_unit(self.state.goal_direction[CURRENT_KEY:CURRENT_KEY + 1],
+                                                       "the predicted goal direction of key"))[0]
+
+    @cached_property
+    def inverse_trajectory_position(self) -> np.ndarray:
+        ground, rotation = self._goal_frame
+        return _points_to_scene(_ground(self.layout.view(self.output, "inverse_trajectory.position")), ground, rotation)
+
+    @cached_property
+    def inverse_trajectory_facing(self) -> np.ndarray:
+        _, rotation = self._goal_frame
+        return _level_unit(_directions_to_scene(_ground(self.layout.view(self.output, "inverse_trajectory.direction")),
+                                                rotation), "the predicted inverse trajectory facing of key")
 
 
 def decode_posenet(layouts: CouchLayouts, state: RolloutState, output) -> DecodedPose:
@@ -406,17 +432,9 @@ def decode_posenet(layouts: CouchLayouts, state: RolloutState, output) -> Decode
         contacts=out.take(y, "contacts"),
         past=now.past.advanced(r, now.facing, now.trajectory_styles[0], now.global_phases[0]),
     )
-    # the joints 1 s ahead sit relative to the root of that frame: the trajectory's last key
-    last = root_rotations(facing[-1:])[0]
-    future_joints = _points_to_scene(out.view(y, "future_joint_positions"), trajectory[-1], last)
-    # the inverse trajectory's frame: frame s's goal (its current key) on the ground, levelled
-    goal_ground = goal_position[CURRENT_KEY] * np.array([1.0, 1.0, 0.0])
-    goal_rotation = root_rotations(_level_unit(goal_direction[CURRENT_KEY:CURRENT_KEY + 1],
-                                               "the predicted goal direction of key"))[0]
-    inverse_position = _points_to_scene(_ground(out.view(y, "inverse_trajectory.position")), goal_ground, goal_rotation)
-    inverse_facing = _level_unit(_directions_to_scene(_ground(out.view(y, "inverse_trajectory.direction")),
-                                                      goal_rotation), "the predicted inverse trajectory facing of key")
-    return DecodedPose(pose, future_joints, inverse_position, inverse_facing)
+    kept = np.array(y)  # decoded later: the caller may reuse its array
+    kept.setflags(write=False)
+    return DecodedPose(pose, kept, out)
 
 
 # ---- the SMPL frame of predicted joints ------------------------------------------------------------------
