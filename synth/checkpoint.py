@@ -35,7 +35,7 @@ import math
 import random
 import re
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -62,7 +62,8 @@ def _strict_keys(cls, data, where: str) -> None:
     if not isinstance(data, Mapping):
         raise UsageError(f"{where}: a {cls.__name__} must be a JSON object, not {type(data).__name__}")
     names = [f.name for f in fields(cls)]
-    unknown, missing = sorted(set(data) - set(names)), [n for n in names if n not in data]
+    required = [f.name for f in fields(cls) if f.default is MISSING and f.default_factory is MISSING]
+    unknown, missing = sorted(set(data) - set(names)), [n for n in required if n not in data]
     if unknown or missing:
         raise UsageError(f"{where}: {cls.__name__} has unknown keys {unknown or 'none'} and lacks "
                          f"{missing or 'none'} (keys: {', '.join(names)})")
@@ -83,7 +84,8 @@ class TrainingState:
     time so far; ``teacher_forcing`` ControlNet's scheduled-sampling probability for the next epoch
     (None for the other networks); ``settings`` how the run trains (synth.training.TrainSettings as
     JSON scalars: batch size, learning rates, ...; None where a file was saved outside a run), so a
-    resumed run continues with the settings it started with."""
+    resumed run continues with the settings it started with; ``initialised_from`` the run whose weights a fine-tune
+    started from (``NetworkRun``, with its own history), None for a run from new weights."""
 
     epoch: int
     epochs: int
@@ -92,8 +94,12 @@ class TrainingState:
     elapsed_s: float = 0.0
     teacher_forcing: float | None = None
     settings: Mapping[str, str | int | float | bool | None] | None = None
+    initialised_from: NetworkRun | None = None
 
     def __post_init__(self) -> None:
+        if self.initialised_from is not None and not isinstance(self.initialised_from, NetworkRun):
+            raise UsageError(f"TrainingState.initialised_from must be a NetworkRun or None, not "
+                             f"{type(self.initialised_from).__name__}")
         if not _is_int(self.epochs) or self.epochs < 0:
             raise UsageError(f"TrainingState.epochs must be an integer >= 0, not {self.epochs!r}")
         if not _is_int(self.epoch) or not 0 <= self.epoch <= max(self.epochs, 0):
@@ -118,7 +124,8 @@ class TrainingState:
         return {"epoch": self.epoch, "epochs": self.epochs, "seed": self.seed,
                 "loss_history": [dict(e) for e in self.loss_history], "elapsed_s": self.elapsed_s,
                 "teacher_forcing": self.teacher_forcing,
-                "settings": dict(self.settings) if self.settings is not None else None}
+                "settings": dict(self.settings) if self.settings is not None else None,
+                "initialised_from": self.initialised_from.to_dict() if self.initialised_from is not None else None}
 
     @classmethod
     def from_dict(cls, data: Mapping, where: str = "training") -> TrainingState:
@@ -126,7 +133,10 @@ class TrainingState:
         history = data["loss_history"]
         if not isinstance(history, list):
             raise UsageError(f"{where}: loss_history must be a list, not {history!r}")
-        return cls(**{**data, "loss_history": tuple(dict(e) if isinstance(e, Mapping) else e for e in history)})
+        start = data.get("initialised_from")
+        return cls(**{**data, "loss_history": tuple(dict(e) if isinstance(e, Mapping) else e for e in history),
+                      "initialised_from": NetworkRun.from_dict(start, f"{where} initialised_from")
+                      if start is not None else None})
 
 
 @dataclass(frozen=True)
@@ -593,6 +603,17 @@ def _few(names: list[str]) -> str:
 
 
 # ---- assembling one file from several runs ---------------------------------------------------------
+def network_run(ckpt: Checkpoint, name: str) -> NetworkRun:
+    """The run that trained network ``name`` of a loaded checkpoint: a packed file's record of it, or
+    a run's own checkpoint (from `cli.py train`) with its training state, data and file's sha256."""
+    if name in ckpt.runs:
+        return ckpt.runs[name]
+    if ckpt.training is not None and ckpt.metadata["networks"] == [name]:
+        return NetworkRun(ckpt.training, ckpt.provenance, file_sha256(ckpt.path))
+    raise InputError(f"{ckpt.path}: holds no training run of {name} to record (a run's checkpoint, "
+                     "from `cli.py train`, or a packed file)")
+
+
 def pack_networks(sources: Mapping[str, str | Path], out: str | Path, *, dtype: str = "float16") -> Path:
     """One file holding each network of ``sources`` ({network: checkpoint path}) with its weights
     and normalisation, no optimiser or RNG state, and per network the run it came from
@@ -610,13 +631,7 @@ def pack_networks(sources: Mapping[str, str | Path], out: str | Path, *, dtype: 
     for name, source in sources.items():
         source = Path(source)
         ckpt = load_checkpoint(source, networks=[name])
-        if name in ckpt.runs:
-            runs[name] = ckpt.runs[name]
-        elif ckpt.training is not None and ckpt.metadata["networks"] == [name]:
-            runs[name] = NetworkRun(ckpt.training, ckpt.provenance, file_sha256(source))
-        else:
-            raise InputError(f"{source}: holds no training run of {name} to record (a run's checkpoint, "
-                             "from `cli.py train`, or a packed file)")
+        runs[name] = network_run(ckpt, name)
         loaded[name], modules[name] = ckpt, ckpt.networks[name]
     first = next(iter(loaded.values()))
     for name, ckpt in loaded.items():

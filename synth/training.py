@@ -54,8 +54,10 @@ from synth.checkpoint import (
     NETWORK_CLASSES,
     Checkpoint,
     DatasetProvenance,
+    NetworkRun,
     TrainingState,
     load_checkpoint,
+    network_run,
     save_checkpoint,
 )
 from synth.layout import DATASET_MANIFEST_FORMAT, CouchLayouts, layouts_for
@@ -637,13 +639,15 @@ def train_network(data: str | Path, out: str | Path, network: str, *, config: Co
 
     with deterministic(torch_device.type == "cpu"):
         return _run(features, out, network, config, settings, ckpt, seed, torch_device, train, test, stop_after,
-                    on_step, on_epoch, on_start, start.networks[network] if start is not None else None)
+                    on_step, on_epoch, on_start,
+                    (start.networks[network], network_run(start, network)) if start is not None else None)
 
 
 def _initial_network(init: str | Path, network: str, config: CouchConfig | None) -> Checkpoint:
     start = load_checkpoint(init, networks=[network])
     if network not in start.networks:
         raise InputError(f"{init}: holds no {network} to start from")
+    network_run(start, network)  # a start whose training is not on record would leave the fine-tune's unknown
     if config is not None and (getattr(config, network) != getattr(start.config, network)
                                or config.phases != start.config.phases):
         raise UsageError(f"{init}: its {network} is {getattr(start.config, network).to_dict()} with "
@@ -664,7 +668,7 @@ def _check_same_normalisation(init: str | Path, model: nn.Module, stats: Mapping
 
 
 def _run(features, out, network, config, settings, ckpt, seed, device, train, test, stop_after, on_step, on_epoch,
-         on_start, initial: nn.Module | None = None) -> TrainingRun:
+         on_start, initial: tuple[nn.Module, NetworkRun] | None = None) -> TrainingRun:
     shuffle = torch.Generator().manual_seed(seed + 1)
     sampling = torch.Generator(device=device).manual_seed(seed + 2)
     if ckpt is None:
@@ -673,10 +677,11 @@ def _run(features, out, network, config, settings, ckpt, seed, device, train, te
             model = NETWORK_CLASSES[network](getattr(config, network), config.layouts())
             set_normalisation(model, features.stats)
         else:
-            model = initial
+            model = initial[0]
         model.to(device).train()
         optimiser, scheduler = _optimiser(model, settings)
-        state = TrainingState(0, settings.epochs, seed, (), 0.0, _forcing(network, config, 0), settings.to_dict())
+        state = TrainingState(0, settings.epochs, seed, (), 0.0, _forcing(network, config, 0), settings.to_dict(),
+                              initialised_from=initial[1] if initial is not None else None)
     else:
         model = ckpt.networks[network].to(device).train()
         optimiser, scheduler = _optimiser(model, settings)
@@ -705,7 +710,7 @@ def _run(features, out, network, config, settings, ckpt, seed, device, train, te
         history.append(record)
         run_samples += len(train)
         state = TrainingState(epoch + 1, settings.epochs, seed, tuple(history), state.elapsed_s + seconds,
-                              _forcing(network, config, epoch + 1), settings.to_dict())
+                              _forcing(network, config, epoch + 1), settings.to_dict(), state.initialised_from)
         save_checkpoint(out, {network: model}, config=config, optimisers={network: optimiser},
                         schedulers={network: scheduler} if scheduler else None, training=state,
                         provenance=features.provenance, generators={"shuffle": shuffle, "sampling": sampling})

@@ -11,6 +11,7 @@ import torch
 
 import cli
 from core.errors import InputError
+from core.files import file_sha256
 from synth.checkpoint import load_checkpoint
 from synth.networks import ContactNet, ControlNet, PoseNet, teacher_forcing_probability, with_dropout
 from synth.training import (
@@ -278,6 +279,14 @@ def test_init_fine_tunes_from_a_checkpoints_weights_as_a_new_run(features, tmp_p
     assert changed  # and it trained on
     log = json.loads((tmp_path / "tuned.log.json").read_text())
     assert log["initialised_from"] == str(first)
+    # the start's run stays on record, in the checkpoint and in a packed file made from it
+    start_run = a.training.initialised_from
+    assert start_run.checkpoint_sha256 == file_sha256(first) and start_run.training.epoch == 3
+    assert start_run.training.loss_history == start.training.loss_history
+    packed = tmp_path / "packed.safetensors"
+    assert cli.main(["model", "pack", "--posenet", str(tuned), "--out", str(packed)]) == 0
+    capsys.readouterr()
+    assert load_checkpoint(packed).runs["posenet"].training.initialised_from == start_run
 
 
 def test_init_refuses_other_sizes_a_resume_and_features_with_other_statistics(features, tmp_path, capsys):
