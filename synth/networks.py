@@ -59,7 +59,10 @@ log = logging.getLogger(__name__)
 
 # torch's LeakyReLU slope (0.01) is used as is: couch.md names LeakyReLU for the published
 # ControlNet but not a slope.
-ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU, "leaky_relu": nn.LeakyReLU, "tanh": nn.Tanh, "gelu": nn.GELU}
+# torch's functional forms at the modules' defaults (ELU alpha 1, LeakyReLU slope 0.01): a call per
+# layer without a module call, which at batch 1 costs as much as the small activation itself
+ACTIVATIONS = {"elu": nn.functional.elu, "relu": nn.functional.relu, "leaky_relu": nn.functional.leaky_relu,
+               "tanh": torch.tanh, "gelu": nn.functional.gelu}
 
 
 # ---- configs -------------------------------------------------------------------------------------
@@ -379,7 +382,7 @@ class _MLP(nn.Module):
         super().__init__()
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in pairwise((in_size, *sizes)))
         self.activation_name = activation
-        self.activate = ACTIVATIONS[activation]()
+        self.activate = ACTIVATIONS[activation]
         self.dropout = nn.Dropout(dropout)
         self.activated = tuple(i < len(sizes) - 1 or last_activation for i in range(len(sizes)))
 
@@ -463,7 +466,7 @@ class _ExpertMLP(nn.Module):
         super().__init__()
         self.layers = nn.ModuleList(ExpertLinear(a, b, experts) for a, b in pairwise((in_size, *sizes)))
         self.activation_name = activation
-        self.activate = ACTIVATIONS[activation]()
+        self.activate = ACTIVATIONS[activation]
         self.dropout = nn.Dropout(dropout)
 
     def forward(self, x: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
