@@ -289,7 +289,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="continue the run that wrote CKPT (its config, settings and seed; on CPU bit for bit)")
     p.add_argument("--init", type=Path, metavar="CKPT",
                    help="fine-tune: a new run (its own --epochs, --lr, --seed) from the weights of CKPT's network; "
-                        "the sizes are CKPT's (a --preset must match them) and DIR must have CKPT's statistics")
+                        "the sizes and the input normalisation are CKPT's (a --preset must match them); DIR may hold "
+                        "other data")
     p.add_argument("--seed", type=int, metavar="S", help="initial weights, shuffling, dropout and sampling (default 0)")
     p.add_argument("--preset", choices=("paper", "published-code", "compact"),
                    help="the network sizes: the paper's (default), the published code's (with its ramp phases) or "

@@ -596,9 +596,9 @@ def train_network(data: str | Path, out: str | Path, network: str, *, config: Co
     must be the same: its stats.npz's sha256). With ``init`` (a fine-tune) the network's weights and
     normalisation come from that checkpoint and a new run starts from them: new optimiser, schedule
     (``settings``) and seed; its config for the network must be ``config``'s (None takes the
-    checkpoint's). The inputs stay normalised as the weights learnt them, so features built with other
-    statistics are refused unless the network's normalisation matches. ``stop_after`` ends this call
-    after that many epochs (resumable). ``on_start(first epoch, epochs, batches per epoch)``, ``on_step(losses)`` and
+    checkpoint's). The batches are normalised with the checkpoint's statistics, as the weights learnt
+    them, on features of any data with the same layout (another dataset's own statistics are not
+    used). ``stop_after`` ends this call after that many epochs (resumable). ``on_start(first epoch, epochs, batches per epoch)``, ``on_step(losses)`` and
     ``on_epoch(epoch, history so far, settings)`` report progress."""
     if network not in NETWORK_NAMES:
         raise UsageError(f"network must be one of {', '.join(NETWORK_NAMES)}, not {network!r}")
@@ -627,7 +627,7 @@ def train_network(data: str | Path, out: str | Path, network: str, *, config: Co
                          f"than {features.root} ({features.provenance.to_dict()})")
 
     if start is not None:
-        _check_same_normalisation(init, start.networks[network], features.stats)
+        _note_other_statistics(init, start.networks[network], features.stats)
     train = load_samples(features, network, "train", config, settings).to(torch_device)
     test = load_samples(features, network, "test", config, settings).to(torch_device)
     if len(train) == 0:
@@ -656,15 +656,17 @@ def _initial_network(init: str | Path, network: str, config: CouchConfig | None)
     return start
 
 
-def _check_same_normalisation(init: str | Path, model: nn.Module, stats: Mapping[str, np.ndarray]) -> None:
+def _note_other_statistics(init: str | Path, model: nn.Module, stats: Mapping[str, np.ndarray]) -> None:
+    """Log where the features' statistics differ from the ones the start's weights learnt with: the
+    fine-tune keeps the start's (the batches are normalised by the module's own buffers)."""
     probe = copy.deepcopy(model)
     set_normalisation(probe, stats)
-    mine, theirs = dict(model.named_buffers()), dict(probe.named_buffers())
-    for name, value in mine.items():
-        if not torch.allclose(value, theirs[name], rtol=1e-3, atol=1e-6):  # fp16-stored checkpoints round at 5e-4
-            raise InputError(f"{init}: its network normalises its inputs and outputs with other statistics than "
-                             f"these features' stats.npz ({name} differs): a fine-tune must see its data "
-                             f"as its weights learnt it; build the features with that checkpoint's data")
+    theirs = dict(probe.named_buffers())
+    differ = [name for name, value in model.named_buffers()
+              if not torch.allclose(value, theirs[name], rtol=1e-3, atol=1e-6)]  # fp16-stored files round at 5e-4
+    if differ:
+        log.info("%s: these features' statistics differ from the ones its weights learnt with (%s); the fine-tune "
+                 "keeps the checkpoint's normalisation", init, ", ".join(differ))
 
 
 def _run(features, out, network, config, settings, ckpt, seed, device, train, test, stop_after, on_step, on_epoch,

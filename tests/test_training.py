@@ -289,7 +289,8 @@ def test_init_fine_tunes_from_a_checkpoints_weights_as_a_new_run(features, tmp_p
     assert load_checkpoint(packed).runs["posenet"].training.initialised_from == start_run
 
 
-def test_init_refuses_other_sizes_a_resume_and_features_with_other_statistics(features, tmp_path, capsys):
+def test_init_refuses_other_sizes_and_a_resume_and_keeps_its_normalisation_on_other_data(features, tmp_path,
+                                                                                         capsys):
     common = ["train", "posenet", "--data", str(features), "--device", "cpu"]
     first = tmp_path / "first.safetensors"
     assert cli.main([*common, "--out", str(first), "--epochs", "1", "--small"]) == 0
@@ -298,12 +299,17 @@ def test_init_refuses_other_sizes_a_resume_and_features_with_other_statistics(fe
     assert code == 2 and "same sizes" in capsys.readouterr().err
     code = cli.main([*common, "--out", str(tmp_path / "o.safetensors"), "--init", str(first), "--resume", str(first)])
     assert code == 2 and "--init" in capsys.readouterr().err
+    # other data: its own statistics are not used, the weights keep seeing inputs scaled as they learnt
     other = tmp_path / "other"
     shutil.copytree(features, other)
     stats = dict(np.load(other / "stats.npz"))
     stats["posenet_input_mean"] = stats["posenet_input_mean"] + 0.5
     np.savez(other / "stats.npz", **stats)
-    code = cli.main(["train", "posenet", "--data", str(other), "--device", "cpu", "--out", str(tmp_path / "o.safetensors"),
-                     "--init", str(first)])
-    err = capsys.readouterr().err
-    assert code == 2 and "other statistics" in err and not (tmp_path / "o.safetensors").exists()
+    tuned = tmp_path / "tuned.safetensors"
+    assert cli.main(["train", "posenet", "--data", str(other), "--device", "cpu", "--out", str(tuned),
+                     "--init", str(first), "--epochs", "1"]) == 0
+    capsys.readouterr()
+    start, after = load_checkpoint(first).networks["posenet"], load_checkpoint(tuned).networks["posenet"]
+    for name, value in start.named_buffers():
+        assert torch.equal(value, dict(after.named_buffers())[name]), name
+    assert not torch.allclose(after.input_mean, torch.as_tensor(stats["posenet_input_mean"], dtype=torch.float32))
