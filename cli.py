@@ -254,6 +254,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seed", type=int, default=0, metavar="S", help="reproduces the sequences and the split (default 0)")
     q.add_argument("--prefix", default="", metavar="P",
                    help="put before every sequence name, so that makes of several seeds can be built together")
+    q.add_argument("--chairs", metavar="KINDS",
+                   help="comma-separated chair kinds to draw from: stool, chair, armchair (default all three, in "
+                        "sim.chairs' shares 1:2:1)")
     q = steps.add_parser("build", formatter_class=_formatter,
                          help="per sequence the PoseNet and ControlNet inputs, train-split statistics and a manifest",
                          description="Compute every sequence's PoseNet input blocks, ControlNet input and labels "

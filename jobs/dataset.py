@@ -213,19 +213,23 @@ def cmu_sequences(cmu_dir: Path = CMU_DIR) -> list[DatasetSequence]:
 
 
 # ---- procedural sequences ---------------------------------------------------------------------------
-def make_dataset(out: Path, sequences: int, seed: int = 0, prefix: str = "") -> dict:
+def make_dataset(out: Path, sequences: int, seed: int = 0, prefix: str = "", chair_kinds=None) -> dict:
     """``sequences`` procedural human-chair interactions (sim.interactions, table 1's shares, each type
     at least once from 6 on) written into the dataset layout under ``out``, with a split drawn by
     draw_split(seed). Sequences are named ``<prefix><type>_<index>``: a prefix keeps the makes of
-    several seeds apart when one build reads them all. Returns a summary (names, counts per type,
-    frames, split)."""
+    several seeds apart when one build reads them all. ``chair_kinds`` keeps some of sim.chairs'
+    kinds (stool, chair, armchair; None: all, the usual draw). Returns a summary (names, counts per
+    type, frames, split)."""
+    from sim.chairs import CHAIR_KINDS
     from sim.interactions import generate_interactions
+
+    chair_kinds = CHAIR_KINDS if chair_kinds is None else tuple(chair_kinds)
 
     if sequences < 1:
         raise UsageError(f"--sequences must be at least 1, not {sequences}")
     check_name(f"{prefix}x")  # a prefix that would make a bad folder name is refused before any work
-    names, counts, frames = [], {}, 0
-    for k, item in enumerate(generate_interactions(sequences, seed)):
+    names, counts, chairs, frames = [], {}, {}, 0
+    for k, item in enumerate(generate_interactions(sequences, seed, chair_kinds=chair_kinds)):
         name = f"{prefix}{item.kind}_{k:04d}"
         vertices, triangles = chair_mesh(item.chair)
         meta = {"interaction": item.kind, "source": "sim.interactions", "seed": int(item.seed),
@@ -236,10 +240,11 @@ def make_dataset(out: Path, sequences: int, seed: int = 0, prefix: str = "") -> 
                                             triangles, meta))
         names.append(name)
         counts[item.kind] = counts.get(item.kind, 0) + 1
+        chairs[item.chair.kind] = chairs.get(item.chair.kind, 0) + 1
         frames += item.motion.frame_count
     split = draw_split(names, seed)
     write_split(out, split["train"], split["test"])
-    return {"out": str(out), "sequences": len(names), "by_interaction": counts, "frames": frames,
+    return {"out": str(out), "sequences": len(names), "by_interaction": counts, "by_chair": chairs, "frames": frames,
             "minutes": round(frames / SERIES_FPS / 60.0, 2), "train": len(split["train"]), "test": len(split["test"])}
 
 
@@ -521,7 +526,8 @@ def inspect_dataset(root: Path, png: Path | None = None) -> dict:
 
 def run(args) -> int:
     if args.dataset_command == "make":
-        print(json.dumps(make_dataset(args.out, args.sequences, args.seed, args.prefix)))
+        print(json.dumps(make_dataset(args.out, args.sequences, args.seed, args.prefix,
+                                      args.chairs.split(",") if args.chairs else None)))
         return 0
     if args.dataset_command == "build":
         manifest = build_dataset(args.from_, args.out, args.split_seed, args.phases)

@@ -88,6 +88,11 @@ class ChairParameters:
     armrest_height_m: float = 0.20
     armrest_width_m: float = 0.06
 
+    @property
+    def kind(self) -> str:
+        """armchair (armrests), chair (a back, no armrests) or stool (neither): CHAIR_KINDS' names."""
+        return "armchair" if self.armrests else "chair" if self.back else "stool"
+
     def __post_init__(self) -> None:
         if self.legs not in LEG_KINDS:
             raise UsageError(f"legs must be one of {', '.join(LEG_KINDS)}, not {self.legs!r}")
@@ -144,18 +149,36 @@ def _check_range(name: str, value: float, bounds: tuple[float, float]) -> None:
 
 
 # ---- drawing chairs -------------------------------------------------------------------------------
-def random_chair_parameters(rng: np.random.Generator | int | None = None) -> ChairParameters:
+CHAIR_KIND_SHARES = {"stool": 0.25, "chair": 0.50, "armchair": 0.25}  # random_chair_parameters' draw
+CHAIR_KINDS = tuple(CHAIR_KIND_SHARES)
+
+
+def chair_kind_shares(kinds=CHAIR_KINDS) -> np.ndarray:
+    """(3,) the draw's shares of stool, chair, armchair with only ``kinds`` kept, renormalised."""
+    chosen = tuple(kinds)
+    unknown = [k for k in chosen if k not in CHAIR_KIND_SHARES]
+    if unknown or not chosen:
+        raise UsageError(f"chair kinds must be some of {', '.join(CHAIR_KINDS)}, not {', '.join(chosen) or 'none'}")
+    shares = np.array([CHAIR_KIND_SHARES[k] if k in chosen else 0.0 for k in CHAIR_KINDS])
+    return shares / shares.sum()
+
+
+def random_chair_parameters(rng: np.random.Generator | int | None = None, *,
+                            kinds=CHAIR_KINDS) -> ChairParameters:
     """A plausible chair drawn from ``rng`` (a numpy Generator, or a seed for one): the same seed gives
     the same chair.
 
     Seat height uniform in 0.38-0.55 m. A quarter of the draws are stools (no back, no armrests); the
-    others have a back, and a third of those have armrests as well. Legs: four (70 %), a pedestal (15 %)
-    or a solid block to the floor (15 %). The armrests always stay at least 0.12 m below the back's top,
-    so the backrest is the chair's tallest part (synth.chair.estimate_chair_frame finds it there).
+    others have a back, and a third of those have armrests as well (CHAIR_KIND_SHARES); ``kinds``
+    keeps only some of the three, in the same proportions between them (every kind: the draw as it
+    always was, chair for chair). Legs: four (70 %), a pedestal (15 %) or a solid block to the floor
+    (15 %). The armrests always stay at least 0.12 m below the back's top, so the backrest is the
+    chair's tallest part (synth.chair.estimate_chair_frame finds it there).
     """
+    shares = chair_kind_shares(kinds)
     rng = np.random.default_rng(rng)
     u = rng.uniform
-    kind = rng.choice(3, p=[0.25, 0.50, 0.25])  # stool, chair, armchair
+    kind = rng.choice(3, p=shares)  # stool, chair, armchair
     back, armrests = bool(kind >= 1), bool(kind == 2)
     legs = LEG_KINDS[int(rng.choice(3, p=[0.70, 0.15, 0.15]))]
     seat_width = u(0.46, 0.62) if armrests else u(0.36, 0.58)

@@ -66,7 +66,14 @@ from sim.capture import (
     pose_body,
     two_bone_ik,
 )
-from sim.chairs import ChairParameters, chair_parts, contact_regions, random_chair_parameters
+from sim.chairs import (
+    CHAIR_KINDS,
+    ChairParameters,
+    chair_kind_shares,
+    chair_parts,
+    contact_regions,
+    random_chair_parameters,
+)
 
 J = JOINT_INDEX
 # Table 1 of the COUCH supplementary: the interaction types and their shares of the dataset (%).
@@ -767,16 +774,17 @@ def _hand_labels(touches: list[_Touch], t: np.ndarray) -> tuple[np.ndarray, np.n
 
 
 def generate_interaction(kind: str, seed: int = 0, *, fps: float = 30.0, skeleton: Skeleton | None = None,
-                         chair: ChairParameters | None = None) -> Interaction:
+                         chair: ChairParameters | None = None, chair_kinds=CHAIR_KINDS) -> Interaction:
     """One sequence of ``kind`` (INTERACTION_TYPES) on ``skeleton`` (default skeleton_from_height(1.75))
-    with ``chair`` (default: sim.chairs.random_chair_parameters drawn from the seed). Deterministic
-    for a seed."""
+    with ``chair`` (default: sim.chairs.random_chair_parameters of ``chair_kinds`` drawn from the
+    seed). Deterministic for a seed."""
     if kind not in INTERACTION_SHARES:
         raise UsageError(f"interaction type must be one of {', '.join(INTERACTION_TYPES)}, not {kind!r}")
     if not (math.isfinite(fps) and fps > 0):
         raise UsageError(f"fps must be positive, not {fps}")
     sk = skeleton or skeleton_from_height(1.75)
-    params = chair if chair is not None else random_chair_parameters(np.random.default_rng([int(seed), 11]))
+    params = chair if chair is not None else random_chair_parameters(np.random.default_rng([int(seed), 11]),
+                                                                     kinds=chair_kinds)
     if not isinstance(params, ChairParameters):
         raise UsageError(f"chair must be sim.chairs.ChairParameters, not {type(params).__name__}")
     body = _body(sk)
@@ -820,11 +828,15 @@ def interaction_counts(n: int) -> dict[str, int]:
     return counts
 
 
-def generate_interactions(n: int, seed: int = 0, *, fps: float = 30.0, skeleton: Skeleton | None = None) -> list[Interaction]:
+def generate_interactions(n: int, seed: int = 0, *, fps: float = 30.0, skeleton: Skeleton | None = None,
+                          chair_kinds=CHAIR_KINDS) -> list[Interaction]:
     """``n`` sequences in table 1's proportions (interaction_counts), in an order shuffled by ``seed``,
-    each with its own chair and seed (derived from ``seed`` and its index: the same call gives the same list)."""
+    each with its own chair (of ``chair_kinds``) and seed (derived from ``seed`` and its index: the
+    same call gives the same list)."""
+    chair_kind_shares(chair_kinds)  # refused before any work
     counts = interaction_counts(n)
     kinds = [k for k in INTERACTION_TYPES for _ in range(counts[k])]
     order = np.random.default_rng([int(seed), 13]).permutation(len(kinds))
     seeds = np.random.default_rng([int(seed), 14]).integers(0, 2**31 - 1, size=len(kinds))
-    return [generate_interaction(kinds[i], int(seeds[j]), fps=fps, skeleton=skeleton) for j, i in enumerate(order)]
+    return [generate_interaction(kinds[i], int(seeds[j]), fps=fps, skeleton=skeleton, chair_kinds=chair_kinds)
+            for j, i in enumerate(order)]

@@ -187,6 +187,21 @@ def test_the_same_seed_gives_the_same_chair_and_mesh_and_other_seeds_differ():
     assert len({random_chair_parameters(seed) for seed in range(20)}) == 20
 
 
+def test_drawing_only_some_chair_kinds_keeps_to_them_and_all_kinds_draw_as_always():
+    for seed in range(40):  # every kind: the usual draw, chair for chair
+        assert random_chair_parameters(seed, kinds=("stool", "chair", "armchair")) == random_chair_parameters(seed)
+    # the behaviour tests' chairs, drawn before kinds existed
+    assert random_chair_parameters(1013).kind == "armchair" and round(random_chair_parameters(1013).seat_height_m, 3) == 0.51
+    assert random_chair_parameters(1001).kind == "chair" and random_chair_parameters(1003).kind == "stool"
+    assert {random_chair_parameters(seed, kinds=("armchair",)).kind for seed in range(40)} == {"armchair"}
+    mixed = [random_chair_parameters(seed, kinds=["stool", "chair"]).kind for seed in range(60)]
+    assert set(mixed) == {"stool", "chair"} and mixed.count("chair") > mixed.count("stool")  # 2:1 as in the usual draw
+    with pytest.raises(UsageError, match="chair kinds"):
+        random_chair_parameters(0, kinds=("sofa",))
+    with pytest.raises(UsageError, match="chair kinds"):
+        random_chair_parameters(0, kinds=())
+
+
 def test_random_chairs_include_stools_backs_armrests_every_leg_kind_and_seat_heights_across_the_range():
     draws = [random_chair_parameters(seed) for seed in range(300)]
     heights = np.array([p.seat_height_m for p in draws])

@@ -320,3 +320,16 @@ def test_dataset_make_prefix_names_every_sequence_and_keeps_the_seeds_split(tmp_
     capsys.readouterr()
     assert cli.main(["dataset", "make", "--out", str(tmp_path / "bad"), "--sequences", "2", "--prefix", "a/b"]) == 2
     assert "must be letters, digits" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+
+
+def test_dataset_make_chairs_draws_only_the_given_kinds_and_refuses_unknown_ones(tmp_path, capsys):
+    import json as _json
+
+    from ingest.dataset_files import list_sequences, read_sequence
+
+    out = tmp_path / "arm"
+    assert cli.main(["dataset", "make", "--out", str(out), "--sequences", "3", "--seed", "2", "--chairs", "armchair"]) == 0
+    assert _json.loads(capsys.readouterr().out)["by_chair"] == {"armchair": 3}
+    assert all(read_sequence(out, n).meta["chair"]["armrests"] for n in list_sequences(out))
+    code = cli.main(["dataset", "make", "--out", str(tmp_path / "bad"), "--sequences", "2", "--chairs", "stool,sofa"])
+    assert code == 2 and "sofa" in capsys.readouterr().err and not (tmp_path / "bad").exists()
