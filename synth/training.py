@@ -598,8 +598,9 @@ def train_network(data: str | Path, out: str | Path, network: str, *, config: Co
     (``settings``) and seed; its config for the network must be ``config``'s (None takes the
     checkpoint's). The batches are normalised with the checkpoint's statistics, as the weights learnt
     them, on features of any data with the same layout (another dataset's own statistics are not
-    used). ``stop_after`` ends this call after that many epochs (resumable). ``on_start(first epoch, epochs, batches per epoch)``, ``on_step(losses)`` and
-    ``on_epoch(epoch, history so far, settings)`` report progress."""
+    used); the run's TrainingState records the start's run (``initialised_from``). ``stop_after``
+    ends this call after that many epochs (resumable). ``on_start(first epoch, epochs, batches per
+    epoch)``, ``on_step(losses)`` and ``on_epoch(epoch, history so far, settings)`` report progress."""
     if network not in NETWORK_NAMES:
         raise UsageError(f"network must be one of {', '.join(NETWORK_NAMES)}, not {network!r}")
     if stop_after is not None and stop_after < 1:
