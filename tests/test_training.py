@@ -313,3 +313,12 @@ def test_init_refuses_other_sizes_and_a_resume_and_keeps_its_normalisation_on_ot
     for name, value in start.named_buffers():
         assert torch.equal(value, dict(after.named_buffers())[name]), name
     assert not torch.allclose(after.input_mean, torch.as_tensor(stats["posenet_input_mean"], dtype=torch.float32))
+
+
+def test_the_command_lines_presets_are_the_ones_jobs_train_knows():
+    # cli.py writes the names out so that building the parser imports no torch; they must not drift
+    from jobs.train import PRESETS
+
+    parser = cli.build_parser()
+    train = next(a for a in parser._subparsers._group_actions[0].choices["train"]._actions if a.dest == "preset")
+    assert tuple(train.choices) == tuple(PRESETS)
