@@ -23,7 +23,7 @@ import json
 from pathlib import Path
 
 from core.errors import InputError, UsageError
-from synth.checkpoint import FORMAT, Checkpoint, TrainingState, load_checkpoint, pack_networks
+from synth.checkpoint import FORMAT, Checkpoint, NetworkRun, TrainingState, load_checkpoint, pack_networks
 from synth.networks import describe
 
 SHIPPED_MODEL = Path(__file__).resolve().parent.parent / "data" / "models" / "couch-default.safetensors"
@@ -46,7 +46,14 @@ def _state_info(t: TrainingState | None) -> dict | None:
         return None
     return {"epoch": t.epoch, "epochs": t.epochs, "seed": t.seed, "elapsed_s": t.elapsed_s,
             "last_losses": dict(t.loss_history[-1]) if t.loss_history else None,
-            "teacher_forcing": t.teacher_forcing, "settings": dict(t.settings) if t.settings is not None else None}
+            "teacher_forcing": t.teacher_forcing, "settings": dict(t.settings) if t.settings is not None else None,
+            "initialised_from": _run_info(t.initialised_from) if t.initialised_from is not None else None}
+
+
+def _run_info(run: NetworkRun) -> dict:
+    """A network's run: its training state (with the run a fine-tune started from), file and data."""
+    return {**_state_info(run.training), "checkpoint_sha256": run.checkpoint_sha256,
+            "data": run.provenance.to_dict() if run.provenance is not None else None}
 
 
 def _training_info(ckpt: Checkpoint) -> dict | None:
@@ -58,8 +65,7 @@ def model_info(path: Path) -> dict:
     ckpt = load_checkpoint(path)
     networks = {name: _network_info(name, module) for name, module in ckpt.networks.items()}
     for name, run in ckpt.runs.items():
-        networks[name]["training"] = {**_state_info(run.training), "checkpoint_sha256": run.checkpoint_sha256,
-                                      "data": run.provenance.to_dict() if run.provenance is not None else None}
+        networks[name]["training"] = _run_info(run)
     return {
         "checkpoint": str(path), "format": FORMAT, "dtype": ckpt.dtype, "phases": ckpt.config.phases,
         "layout_version": ckpt.layout_version, "layout_fingerprint": ckpt.layout_fingerprint,

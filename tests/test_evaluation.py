@@ -224,7 +224,8 @@ def run_captured(case, control: str):
     chair, seated, nets, point = case
     seen, calls = [], []
     hooks = [nets.posenet.register_forward_pre_hook(lambda m, args: seen.append(args[0][0].numpy().copy())),
-             nets.controlnet.register_forward_hook(lambda m, args, out: calls.append(1))]
+             # its head: ControlNet's last layer in the training forward and the run-time step alike
+             nets.controlnet.head.register_forward_hook(lambda m, args, out: calls.append(1))]
     try:
         result = synthesize(nets, SynthesisRequest(chair, [(point, FREE)], start=seated, seconds=0.3),
                             control=control)

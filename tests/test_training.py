@@ -287,6 +287,10 @@ def test_init_fine_tunes_from_a_checkpoints_weights_as_a_new_run(features, tmp_p
     assert cli.main(["model", "pack", "--posenet", str(tuned), "--out", str(packed)]) == 0
     capsys.readouterr()
     assert load_checkpoint(packed).runs["posenet"].training.initialised_from == start_run
+    assert cli.main(["model", "info", str(packed)]) == 0
+    shown = json.loads(capsys.readouterr().out)["networks"]["posenet"]["training"]
+    assert shown["epoch"] == 1 and shown["initialised_from"]["epoch"] == 3
+    assert shown["initialised_from"]["checkpoint_sha256"] == file_sha256(first)
 
 
 def test_init_refuses_other_sizes_and_a_resume_and_keeps_its_normalisation_on_other_data(features, tmp_path,
