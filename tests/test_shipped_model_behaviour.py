@@ -1,13 +1,15 @@
 """What the shipped COUCH model (data/models/couch-default.safetensors) does on chairs it never saw.
 
-The procedural chairs here are sim.chairs.random_chair_parameters draws (seeds 1001-1004, 1013,
-1017: chairs and stools without armrests and two armchairs), none of which is in the model's
-training data (its chairs come from `dataset make --seed 21` and `--seed 22`, whose chair
-parameters are other draws of continuous distributions). Each attempt is what `cli.py synth` does:
+The procedural chairs here are sim.chairs.random_chair_parameters draws: seeds 1001-1004 (chairs
+and stools without armrests) and 1013, 1017 (armchairs) of the usual draw, and seeds 5001-5003 of
+the armchair-only draw (``kinds=("armchair",)``). None is in the model's training data: its chairs
+come from `dataset make --seed 21`, `--seed 22` and `--seed 31 --chairs armchair`, whose chair
+parameters are other draws of continuous distributions. Each attempt is what `cli.py synth` does:
 the standing start 2 m in front of the chair, the networks at 30 fps and the post-processing IK.
 These tests hold the shipped weights to the issue's behaviour, so a retrained model that loses it
-fails here; the seeds were fixed before the model they are measured on was chosen, and the two
-armchairs among them, where it fails, are kept as strict expected failures.
+fails here. The seeds 1001-1017 were fixed before the model they are measured on was chosen; the
+armchairs 1013 and 1017 were strict expected failures of the model before (it stood in front of the
+seat) until the armchair fine-tune (README, "The shipped model") made them pass.
 """
 from __future__ import annotations
 
@@ -23,12 +25,8 @@ from synth.ik import post_process_ik
 from synth.synthesis import FREE, ContactGoal, SynthesisRequest, scene_targets, synthesize
 
 REACH_M = 0.10  # the issue: given contacts reached within 10 cm
-# the two armchairs among the draws: the shipped model walks up, turns and stands in front of the seat,
-# stepping back 1-2 cm a second, and has not sat down after 25 s (README, "The shipped model"); strict,
-# so that a model that does sit there turns these into failures to be promoted to plain tests
-ARMCHAIR_MISS = pytest.mark.xfail(strict=True, reason="the shipped model does not sit down on armchairs")
-UNSEEN_CHAIRS = (1001, 1002, 1003, 1004, pytest.param(1013, marks=ARMCHAIR_MISS),
-                 pytest.param(1017, marks=ARMCHAIR_MISS))
+UNSEEN_CHAIRS = (1001, 1002, 1003, 1004, 1013, 1017)
+UNSEEN_ARMCHAIRS = (5001, 5002, 5003)  # drawn from the armchairs only
 
 
 @pytest.fixture(scope="module")
@@ -36,9 +34,9 @@ def shipped():
     return load_checkpoint(jobs.model.SHIPPED_MODEL).networks
 
 
-def _chair(seed: int):
-    params = random_chair_parameters(seed)
-    return params, ChairMesh(*chair_mesh(params), name=f"random chair {seed}")
+def _chair(seed: int, kinds=("stool", "chair", "armchair")):
+    params = random_chair_parameters(seed, kinds=kinds)
+    return params, ChairMesh(*chair_mesh(params), name=f"random {'/'.join(kinds)} {seed}")
 
 
 def _middle(points: np.ndarray) -> np.ndarray:
@@ -64,9 +62,11 @@ def _closest_after_activation(result, chair: ChairMesh) -> float:
     return float(np.linalg.norm(hands - targets[None], axis=-1)[:, has].max(axis=1).min())
 
 
-@pytest.mark.parametrize("seed", UNSEEN_CHAIRS)
-def test_the_shipped_model_sits_and_reaches_both_given_contacts_within_10_cm_on_an_unseen_chair(shipped, seed):
-    params, chair = _chair(seed)
+@pytest.mark.parametrize("seed,kinds", [(seed, ("stool", "chair", "armchair")) for seed in UNSEEN_CHAIRS]
+                         + [(seed, ("armchair",)) for seed in UNSEEN_ARMCHAIRS])
+def test_the_shipped_model_sits_and_reaches_both_given_contacts_within_10_cm_on_an_unseen_chair(shipped, seed,
+                                                                                                kinds):
+    params, chair = _chair(seed, kinds)
     request = SynthesisRequest(chair, (ContactGoal(*_side_contacts(params)),), seconds=15.0, seed=0)
     result = synthesize(shipped, request, post_process=post_process_ik)
     assert result.report.goals[0].active_frame is not None, "the character never sat down"
@@ -74,7 +74,7 @@ def test_the_shipped_model_sits_and_reaches_both_given_contacts_within_10_cm_on_
     assert closest <= REACH_M, f"both hands came no closer than {100 * closest:.1f} cm"
 
 
-@pytest.mark.parametrize("seed", (1001, 1002, pytest.param(1017, marks=ARMCHAIR_MISS)))
+@pytest.mark.parametrize("seed", (1001, 1002, 1017))
 def test_the_shipped_model_reaches_a_series_of_three_contacts_in_order(shipped, seed):
     params, chair = _chair(seed)
     right, left = _side_contacts(params)
