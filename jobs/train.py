@@ -52,7 +52,10 @@ def _config(args) -> CouchConfig | None:
         if given:
             raise UsageError(f"--resume continues the run with its own config and settings: drop {', '.join(given)}")
         return None
-    if args.init is not None and not (args.preset or args.small or args.phases):
+    if args.init is not None and not args.preset:
+        if args.small or args.phases:
+            raise UsageError("--init trains at CKPT's sizes and phases: drop --small and --phases, or give the "
+                             "--preset they must match")
         return None  # the checkpoint's sizes
     config = PRESETS[args.preset or "paper"]()
     if args.small:
@@ -187,7 +190,7 @@ def run(args) -> int:
     progress = _Progress(args.network)
     info = {"network": args.network, "checkpoint": str(out), "data": str(args.data), "resumed_from":
             str(args.resume) if args.resume is not None else None,
-            "initialised_from": str(args.init) if args.init is not None else None}
+            "initialised_from": str(args.init) if args.init is not None else None}  # a resume: from the run, below
 
     def on_epoch(epoch: int, history, run_settings: TrainSettings) -> None:
         progress.epoch(epoch, history[-1], progress.last)
@@ -201,6 +204,10 @@ def run(args) -> int:
                                on_start=progress.start)
     finally:
         progress.close()
+    start = result.initialised_from
+    info.update(initialised_from=info["initialised_from"] or (f"the run whose checkpoint has sha256 "
+                                                              f"{start.checkpoint_sha256}" if start else None),
+                initialised_from_sha256=start.checkpoint_sha256 if start else None)
     info.update(device=result.device, seed=result.seed, settings=result.settings.to_dict(),
                 phases=result.config.phases, config=getattr(result.config, result.network).to_dict(),
                 finished=result.finished)

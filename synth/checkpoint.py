@@ -35,7 +35,7 @@ import math
 import random
 import re
 from collections.abc import Mapping
-from dataclasses import MISSING, dataclass, field, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -58,12 +58,13 @@ _SHA256 = re.compile(r"[0-9a-f]{64}")
 
 
 # ---- the training state and the data's provenance ------------------------------------------------
-def _strict_keys(cls, data, where: str) -> None:
+def _strict_keys(cls, data, where: str, optional: tuple[str, ...] = ()) -> None:
+    """Exactly ``cls``'s fields as keys; ``optional`` ones (added after files were written without
+    them) may be missing."""
     if not isinstance(data, Mapping):
         raise UsageError(f"{where}: a {cls.__name__} must be a JSON object, not {type(data).__name__}")
     names = [f.name for f in fields(cls)]
-    required = [f.name for f in fields(cls) if f.default is MISSING and f.default_factory is MISSING]
-    unknown, missing = sorted(set(data) - set(names)), [n for n in required if n not in data]
+    unknown, missing = sorted(set(data) - set(names)), [n for n in names if n not in data and n not in optional]
     if unknown or missing:
         raise UsageError(f"{where}: {cls.__name__} has unknown keys {unknown or 'none'} and lacks "
                          f"{missing or 'none'} (keys: {', '.join(names)})")
@@ -125,11 +126,12 @@ class TrainingState:
                 "loss_history": [dict(e) for e in self.loss_history], "elapsed_s": self.elapsed_s,
                 "teacher_forcing": self.teacher_forcing,
                 "settings": dict(self.settings) if self.settings is not None else None,
-                "initialised_from": self.initialised_from.to_dict() if self.initialised_from is not None else None}
+                # only where there is one, so that code from before the field still reads a run from new weights
+                **({"initialised_from": self.initialised_from.to_dict()} if self.initialised_from is not None else {})}
 
     @classmethod
     def from_dict(cls, data: Mapping, where: str = "training") -> TrainingState:
-        _strict_keys(cls, data, where)
+        _strict_keys(cls, data, where, optional=("initialised_from",))
         history = data["loss_history"]
         if not isinstance(history, list):
             raise UsageError(f"{where}: loss_history must be a list, not {history!r}")

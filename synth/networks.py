@@ -667,10 +667,17 @@ def _lstm_cell_step(lstm: nn.LSTM, x: torch.Tensor, state: tuple[torch.Tensor, t
     costs 0.62 ms for the compact ControlNet's 2 x 256 layers, this 0.22 ms: the LSTM was the
     largest single cost of a run-time frame."""
     hidden, layers = lstm.hidden_size, lstm.num_layers
+    if x.ndim != 2 or x.shape[1] != lstm.input_size:
+        raise UsageError(f"the LSTM step needs (batch, {lstm.input_size}) input, not {tuple(x.shape)}")
     if state is None:
         zeros = x.new_zeros(layers, x.shape[0], hidden)
         state = (zeros, zeros)
     h0, c0 = state
+    wanted = (layers, x.shape[0], hidden)
+    for name, t in (("h", h0), ("c", c0)):  # nn.LSTM refuses these too; a broadcast would be silently wrong
+        if tuple(t.shape) != wanted or t.dtype != x.dtype or t.device != x.device:
+            raise UsageError(f"the LSTM state's {name} must be {wanted} {x.dtype} on {x.device}, not "
+                             f"{tuple(t.shape)} {t.dtype} on {t.device}")
     packed = _packed_lstm(lstm)
     top, hs, cs = x, [], []
     for layer in range(layers):
@@ -754,10 +761,12 @@ class ControlNet(_Normalised):
         x = _check_features(x, self.in_size, "ControlNet input")
         if x.ndim != 3:
             raise UsageError(f"ControlNet input must be (batch, frames, {self.in_size}), not {tuple(x.shape)}")
-        encoded = torch.cat([self.pose_encoder(x[..., self.pose_slice]),
-                             self.control_encoder(x[..., self.control_slice])], dim=-1)
-        hidden, state = self.lstm(encoded, state)
+        hidden, state = self.lstm(self._encode(x), state)
         return ControlNetOutput(self.head(hidden), state)
+
+    def _encode(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.pose_encoder(x[..., self.pose_slice]),
+                          self.control_encoder(x[..., self.control_slice])], dim=-1)
 
     def step(self, x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor] | None = None) -> ControlNetOutput:
         """One frame: x (B x in) -> prediction (B x out) and the next state. Without gradients in
@@ -768,9 +777,7 @@ class ControlNet(_Normalised):
         if self.training or torch.is_grad_enabled():
             out = self(x[:, None], state)
             return ControlNetOutput(out.prediction[:, 0], out.state)
-        encoded = torch.cat([self.pose_encoder(x[..., self.pose_slice]),
-                             self.control_encoder(x[..., self.control_slice])], dim=-1)
-        hidden, state = _lstm_cell_step(self.lstm, encoded, state)
+        hidden, state = _lstm_cell_step(self.lstm, self._encode(x), state)
         return ControlNetOutput(self.head(hidden), state)
 
     def feedback(self, prediction: torch.Tensor) -> torch.Tensor:

@@ -366,7 +366,8 @@ class DecodedPose:
 
     state: frame s's PoseState (its past: frame t's past with frame t appended). The parts no input
     of frame s reads, for the run time to blend or check, decoded when first asked for (the loop
-    never asks, so a frame does not pay for them): future_joint_positions (22, 3) scene, the joints
+    never asks, so a frame does not pay for them, and a flat predicted direction among them raises
+    only then): future_joint_positions (22, 3) scene, the joints
     1 s after s placed at the trajectory's last key; inverse_trajectory_position (7, 3) and
     inverse_trajectory_facing (7, 3) scene, keys 6-12 as predicted relative to the goal of frame s.
     """
@@ -407,7 +408,8 @@ def decode_posenet(layouts: CouchLayouts, state: RolloutState, output) -> Decode
     trajectory's key 6 is root s in root t's frame (synth.targets)."""
     out = _layouts(layouts).posenet_output
     now = _state(state).pose
-    y = _vector(output, out.total, "the PoseNet output")
+    y = np.array(_vector(output, out.total, "the PoseNet output"))  # ours: DecodedPose decodes from it later
+    y.setflags(write=False)
     r, rot = now.root_position, now.root_rotation
 
     trajectory = _points_to_scene(_ground(out.view(y, "future_trajectory.position")), r, rot)
@@ -432,9 +434,7 @@ def decode_posenet(layouts: CouchLayouts, state: RolloutState, output) -> Decode
         contacts=out.take(y, "contacts"),
         past=now.past.advanced(r, now.facing, now.trajectory_styles[0], now.global_phases[0]),
     )
-    kept = np.array(y)  # decoded later: the caller may reuse its array
-    kept.setflags(write=False)
-    return DecodedPose(pose, kept, out)
+    return DecodedPose(pose, y, out)
 
 
 # ---- the SMPL frame of predicted joints ------------------------------------------------------------------

@@ -873,9 +873,10 @@ def _network_parts(networks) -> tuple[ContactNet | None, ControlNet, PoseNet]:
 @contextmanager
 def _inference(modules):
     """Evaluation mode (no dropout), no autograd and torch's own CPU kernels for the block; the
-    modules' modes and the oneDNN flag are restored. oneDNN off: its LSTM kernel takes 11-23 ms for
+    modules' modes and the oneDNN flag are restored. oneDNN off: its LSTM kernel took 11-23 ms for
     one step of ControlNet's LSTM (2 x 512) at batch 1 on one thread, ATen's 1.8 ms (measured on the
-    project's CPU machine, torch 2.13), which made the LSTM half of a frame's time."""
+    project's CPU machine, torch 2.13). The run-time ControlNet step no longer calls nn.LSTM
+    (synth.networks._lstm_cell_step); the flag stays for the other kernels, not re-measured."""
     modes = [m.training for m in modules]
     onednn = torch.backends.mkldnn.enabled
     try:

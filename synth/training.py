@@ -536,6 +536,7 @@ class TrainingRun:
     device: str
     seed: int
     finished: bool
+    initialised_from: NetworkRun | None = None  # a fine-tune's start (TrainingState.initialised_from)
 
 
 @contextlib.contextmanager
@@ -609,7 +610,7 @@ def train_network(data: str | Path, out: str | Path, network: str, *, config: Co
         raise UsageError("resume continues a run and init starts a new one from a checkpoint's weights: give one")
     out, torch_device = Path(out), _resolve_device(device)
     ckpt = load_checkpoint(resume, networks=[network]) if resume is not None else None
-    start = _initial_network(init, network, config) if init is not None else None
+    start, start_run = _initial_network(init, network, config) if init is not None else (None, None)
     if start is not None:
         config = start.config if config is None else config
     if ckpt is not None:
@@ -641,20 +642,20 @@ def train_network(data: str | Path, out: str | Path, network: str, *, config: Co
     with deterministic(torch_device.type == "cpu"):
         return _run(features, out, network, config, settings, ckpt, seed, torch_device, train, test, stop_after,
                     on_step, on_epoch, on_start,
-                    (start.networks[network], network_run(start, network)) if start is not None else None)
+                    (start.networks[network], start_run) if start is not None else None)
 
 
-def _initial_network(init: str | Path, network: str, config: CouchConfig | None) -> Checkpoint:
+def _initial_network(init: str | Path, network: str, config: CouchConfig | None) -> tuple[Checkpoint, NetworkRun]:
+    """The start of a fine-tune and its run (a start whose training is not on record is refused:
+    the fine-tune's own would be unknown)."""
     start = load_checkpoint(init, networks=[network])
-    if network not in start.networks:
-        raise InputError(f"{init}: holds no {network} to start from")
-    network_run(start, network)  # a start whose training is not on record would leave the fine-tune's unknown
+    run = network_run(start, network)
     if config is not None and (getattr(config, network) != getattr(start.config, network)
                                or config.phases != start.config.phases):
         raise UsageError(f"{init}: its {network} is {getattr(start.config, network).to_dict()} with "
                          f"{start.config.phases} phases, not the requested {getattr(config, network).to_dict()} with "
                          f"{config.phases} phases: start from a checkpoint of the same sizes")
-    return start
+    return start, run
 
 
 def _note_other_statistics(init: str | Path, model: nn.Module, stats: Mapping[str, np.ndarray]) -> None:
@@ -726,7 +727,7 @@ def _run(features, out, network, config, settings, ckpt, seed, device, train, te
                         provenance=features.provenance, generators={"shuffle": shuffle, "sampling": sampling})
     return TrainingRun(out, network, config, settings, tuple(history), len(train), len(test), last - first, seconds,
                        run_samples / seconds if seconds > 0 else 0.0, str(device), seed,
-                       state.epoch == settings.epochs)
+                       state.epoch == settings.epochs, state.initialised_from)
 
 
 def _forcing(network: str, config: CouchConfig, epoch: int) -> float | None:

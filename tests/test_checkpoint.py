@@ -13,7 +13,7 @@ from safetensors.torch import save_file
 
 import cli
 import jobs.model
-from core.errors import InputError
+from core.errors import InputError, UsageError
 from core.files import file_sha256
 from synth.checkpoint import (
     FORMAT,
@@ -357,3 +357,14 @@ def test_model_info_without_a_path_describes_the_shipped_model(capsys):
     info = json.loads(capsys.readouterr().out)
     assert info["checkpoint"] == str(jobs.model.SHIPPED_MODEL) and info["dtype"] == "float16"
     assert all(info["networks"][n]["training"]["epoch"] >= 1 for n in ("contactnet", "controlnet", "posenet"))
+
+
+def test_a_training_state_without_the_fine_tune_record_reads_as_a_run_from_new_weights_and_others_stay_required():
+    from synth.checkpoint import TrainingState
+
+    written = TrainingState(2, 3, 0, ({"loss": 1.0},), 1.0).to_dict()
+    assert "initialised_from" not in written  # files of runs from new weights read in code from before the field
+    assert TrainingState.from_dict(written).initialised_from is None
+    del written["loss_history"]
+    with pytest.raises(UsageError, match="loss_history"):
+        TrainingState.from_dict(written)

@@ -260,6 +260,10 @@ def test_controlnet_run_time_steps_without_gradients_equal_torchs_lstm_and_follo
         changed = net(x[:, :1]).prediction[:, 0]
         torch.testing.assert_close(net.step(x[:, 0]).prediction, changed, rtol=1e-5, atol=1e-5)
         assert not torch.allclose(changed, steps[0], atol=1e-4)
+        h, c = state
+        for bad in ((h, c[:, :1]), (h[:1], c[:1]), (h, c.double())):  # nn.LSTM refuses each; no broadcast
+            with pytest.raises(UsageError, match="LSTM state"):
+                net.step(x[:, 0], bad)
 
 
 def test_expert_blending_equals_a_per_sample_sum_of_expert_weights():

@@ -291,6 +291,15 @@ def test_init_fine_tunes_from_a_checkpoints_weights_as_a_new_run(features, tmp_p
     shown = json.loads(capsys.readouterr().out)["networks"]["posenet"]["training"]
     assert shown["epoch"] == 1 and shown["initialised_from"]["epoch"] == 3
     assert shown["initialised_from"]["checkpoint_sha256"] == file_sha256(first)
+    # a fine-tune stopped and resumed keeps its start in the checkpoint and in the log
+    half = tmp_path / "half.safetensors"
+    assert cli.main([*common, "--out", str(half), "--init", str(first), "--epochs", "2", "--stop-after", "1"]) == 0
+    assert cli.main([*common, "--out", str(half), "--resume", str(half)]) == 0
+    capsys.readouterr()
+    assert load_checkpoint(half).training.initialised_from == start_run
+    assert json.loads((tmp_path / "half.log.json").read_text())["initialised_from_sha256"] == file_sha256(first)
+    code = cli.main([*common, "--out", str(tmp_path / "o.safetensors"), "--init", str(first), "--phases", "ramp"])
+    assert code == 2 and "--phases" in capsys.readouterr().err
 
 
 def test_init_refuses_other_sizes_and_a_resume_and_keeps_its_normalisation_on_other_data(features, tmp_path,
