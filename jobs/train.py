@@ -190,7 +190,7 @@ def run(args) -> int:
     progress = _Progress(args.network)
     info = {"network": args.network, "checkpoint": str(out), "data": str(args.data), "resumed_from":
             str(args.resume) if args.resume is not None else None,
-            "initialised_from": str(args.init) if args.init is not None else None}  # a resume: from the run, below
+            "initialised_from": str(args.init) if args.init is not None else None}
 
     def on_epoch(epoch: int, history, run_settings: TrainSettings) -> None:
         progress.epoch(epoch, history[-1], progress.last)
@@ -204,10 +204,8 @@ def run(args) -> int:
                                on_start=progress.start)
     finally:
         progress.close()
-    start = result.initialised_from
-    info.update(initialised_from=info["initialised_from"] or (f"the run whose checkpoint has sha256 "
-                                                              f"{start.checkpoint_sha256}" if start else None),
-                initialised_from_sha256=start.checkpoint_sha256 if start else None)
+    start = result.initialised_from  # a resumed fine-tune has no --init: its start comes from the run
+    info["initialised_from_sha256"] = start.checkpoint_sha256 if start is not None else None
     info.update(device=result.device, seed=result.seed, settings=result.settings.to_dict(),
                 phases=result.config.phases, config=getattr(result.config, result.network).to_dict(),
                 finished=result.finished)

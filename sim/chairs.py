@@ -178,8 +178,8 @@ def random_chair_parameters(rng: np.random.Generator | int | None = None, *,
     shares = chair_kind_shares(kinds)
     rng = np.random.default_rng(rng)
     u = rng.uniform
-    kind = rng.choice(3, p=shares)  # stool, chair, armchair
-    back, armrests = bool(kind >= 1), bool(kind == 2)
+    kind = CHAIR_KINDS[int(rng.choice(len(CHAIR_KINDS), p=shares))]
+    back, armrests = kind != "stool", kind == "armchair"  # what ChairParameters.kind reads back
     legs = LEG_KINDS[int(rng.choice(3, p=[0.70, 0.15, 0.15]))]
     seat_width = u(0.46, 0.62) if armrests else u(0.36, 0.58)
     seat_depth = u(0.36, 0.55)

@@ -406,6 +406,13 @@ class _MLP(nn.Module):
                 for i, (layer, activated) in enumerate(zip(self.layers, self.activated))]
 
 
+def _weight_version(w: torch.Tensor) -> tuple:
+    """What a packed copy of ``w`` is kept against: its in-place version (an optimiser step, a loaded
+    state), storage, device and dtype. A weight made under torch.inference_mode has no version
+    counter: it is keyed by its storage alone."""
+    return (None if w.is_inference() else w._version, w.data_ptr(), w.device, w.dtype)
+
+
 class ExpertLinear(nn.Module):
     """A linear layer whose weights, per sample, are a weighted sum of K experts' weights.
 
@@ -446,10 +453,9 @@ class ExpertLinear(nn.Module):
 
     def _packed_weight(self) -> torch.Tensor:
         """(in x K*out): column k*out + o is expert k's output o; rebuilt when the weight changes
-        (an optimiser step, a loaded state, a move to another device or dtype). A weight made under
-        torch.inference_mode has no version counter: it is keyed by its storage alone."""
+        (``_weight_version``: an optimiser step, a loaded state, a move to another device or dtype)."""
         w = self.weight
-        key = (None if w.is_inference() else w._version, w.data_ptr(), w.device, w.dtype)
+        key = _weight_version(w)
         cached = getattr(self, "_packed", None)
         if cached is None or cached[0] != key:
             with torch.no_grad():
@@ -697,7 +703,7 @@ def _packed_lstm(lstm: nn.LSTM) -> list[tuple[torch.Tensor, torch.Tensor]]:
         raise UsageError("the packed LSTM step needs a unidirectional LSTM with biases and no projection")
     weights = [getattr(lstm, f"{kind}_l{layer}") for layer in range(lstm.num_layers)
                for kind in ("weight_ih", "weight_hh", "bias_ih", "bias_hh")]
-    key = tuple((None if w.is_inference() else w._version, w.data_ptr(), w.device, w.dtype) for w in weights)
+    key = tuple(_weight_version(w) for w in weights)
     cached = getattr(lstm, "_couch_packed", None)
     if cached is None or cached[0] != key:
         with torch.no_grad():

@@ -367,9 +367,9 @@ class DecodedPose:
     state: frame s's PoseState (its past: frame t's past with frame t appended). The parts no input
     of frame s reads, for the run time to blend or check, decoded when first asked for (the loop
     never asks, so a frame does not pay for them, and a flat predicted direction among them raises
-    only then): future_joint_positions (22, 3) scene, the joints
-    1 s after s placed at the trajectory's last key; inverse_trajectory_position (7, 3) and
-    inverse_trajectory_facing (7, 3) scene, keys 6-12 as predicted relative to the goal of frame s.
+    only then): future_joint_positions (22, 3) scene, the joints 1 s after s placed at the
+    trajectory's last key; inverse_trajectory_position (7, 3) and inverse_trajectory_facing (7, 3)
+    scene, keys 6-12 as predicted relative to the goal of frame s.
     """
 
     state: PoseState
